@@ -10,5 +10,5 @@ fi
 python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 # torch first and pinned: a bare `torch` requirement could pull a multi-GB CUDA build.
 python -m pip install -q "torch==2.13.0" 2>&1 | grep -v "^WARNING: Location" || true
-python -m pip install -q -e ".[test,fast]" 2>&1 | grep -v "^WARNING: Location" || true
-python -c "import torch, rtidp; assert torch.__version__.startswith('2.13.0'), torch.__version__"
+python -m pip install -q -e ".[test,fast,robosuite]" 2>&1 | grep -v "^WARNING: Location" || true
+python -c "import torch, rtidp, robosuite; assert torch.__version__.startswith('2.13.0'), torch.__version__"

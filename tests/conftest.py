@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import pytest
 import torch
@@ -9,6 +11,9 @@ import torch
 from rtidp.config import DataConfig, ModelConfig, PolicyConfig, TrainConfig, default_pusht_zarr
 from rtidp.data.dataset import WindowDataset
 from rtidp.data.windows import window_indices
+
+if TYPE_CHECKING:
+    from rtidp.data.robomimic_hdf5 import Demo
 
 
 def tiny_config(**train: object) -> PolicyConfig:
@@ -58,3 +63,52 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+def tiny_policy(cfg: PolicyConfig | None = None, obs: torch.Tensor | None = None, action: torch.Tensor | None = None,
+                seed: int = 0):
+    """A randomly initialised tiny policy with normalisers fitted to `obs`/`action` (default: Push-T-like ranges)."""
+    from rtidp.model.policy import DiffusionPolicy
+
+    cfg = cfg or tiny_config()
+    torch.manual_seed(seed)
+    p = DiffusionPolicy(cfg)
+    if obs is None:
+        obs = torch.rand(100, cfg.model.obs_dim) * 512
+    if action is None:
+        action = obs[:, : cfg.model.action_dim]
+    p.set_normalizers(obs, action)
+    return p
+
+
+ENV_ARGS = '{"env_name": "Lift", "type": 1, "env_kwargs": {"control_freq": 20}}'
+
+
+def synthetic_demos(n: int = 3, obs_dim: tuple[int, ...] = (10, 3, 4, 2), seed: int = 0) -> list["Demo"]:
+    """Random robomimic-style demos of lengths 20, 25, ...; the gripper (last action dim) switches -1 -> +1 midway."""
+    from rtidp.data.robomimic_hdf5 import Demo
+    from rtidp.envs.robosuite_lowdim import OBS_KEYS
+
+    rng = np.random.default_rng(seed)
+    demos = []
+    for i in range(n):
+        length = 20 + 5 * i
+        obs = {k: rng.normal(size=(length, d)) for k, d in zip(OBS_KEYS, obs_dim)}
+        actions = np.concatenate([rng.uniform(-1, 1, (length, 6)), np.where(np.arange(length) > length // 2, 1.0, -1.0)[:, None]], 1)
+        dones = np.zeros(length, dtype=np.int64)
+        dones[-1] = 1
+        demos.append(Demo(obs, actions, rng.normal(size=(length, 32)), np.zeros(length), dones, model_file=f"<mujoco {i}/>"))
+    return demos
+
+
+def lift_config(path, scale: float | None = None) -> PolicyConfig:
+    """A tiny Lift-shaped policy config (19-d obs, 7-d action, gripper dim 6) reading `path`."""
+    import dataclasses
+
+    from rtidp.config import DiscreteConfig
+
+    cfg = tiny_config()
+    return dataclasses.replace(
+        cfg, task="lift_lowdim", data=dataclasses.replace(cfg.data, path=str(path), val_ratio=0.34),
+        model=dataclasses.replace(cfg.model, obs_dim=19, action_dim=7), discrete=DiscreteConfig((6,), scale),
+    )

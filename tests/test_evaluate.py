@@ -4,22 +4,17 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import tiny_config
+from conftest import tiny_policy
 from rtidp.cli import main
 from rtidp.evaluate.history import ObsHistory
 from rtidp.evaluate.rollout import EvalConfig, evaluate
 from rtidp.model.checkpoint import save_policy
-from rtidp.model.policy import DiffusionPolicy
 from rtidp.sampling.factory import SamplerSpec
 
 
 def _policy_file(tmp_path):
-    torch.manual_seed(0)
-    p = DiffusionPolicy(tiny_config())
-    obs = torch.rand(100, 20) * 512
-    p.set_normalizers(obs, obs[:, :2])
     path = tmp_path / "tiny.safetensors"
-    save_policy(path, p)
+    save_policy(path, tiny_policy())
     return path
 
 

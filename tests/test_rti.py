@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from conftest import tiny_config
+from conftest import tiny_config, tiny_policy
 from rtidp.config import NoiseConfig
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.sampling.discrete import clip_guess, scale_dims, snap, unscale_dims
@@ -11,11 +11,7 @@ from rtidp.sampling.rti import RTISampler, parse_steps, shift_chunk, steps_from
 
 @pytest.fixture(scope="module")
 def policy():
-    torch.manual_seed(0)
-    p = DiffusionPolicy(tiny_config())
-    obs = torch.rand(100, 20) * 512
-    p.set_normalizers(obs, obs[:, :2])
-    return p.eval()
+    return tiny_policy().eval()
 
 
 def _cond(policy, b, seed=1):

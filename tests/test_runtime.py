@@ -4,7 +4,7 @@ import sys
 import pytest
 import torch
 
-from conftest import tiny_config
+from conftest import tiny_config, tiny_policy
 from rtidp.config import PolicyConfig
 from rtidp.evaluate.bench import COLUMNS, bench, format_bench
 from rtidp.model.policy import DiffusionPolicy
@@ -20,11 +20,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _policy(cfg: PolicyConfig) -> DiffusionPolicy:
-    torch.manual_seed(0)
-    p = DiffusionPolicy(cfg)
-    obs = torch.rand(100, 20) * 512
-    p.set_normalizers(obs, obs[:, :2])
-    return p.eval()
+    return tiny_policy(cfg).eval()
 
 
 @pytest.fixture(scope="module")

@@ -116,6 +116,26 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_demos(args: argparse.Namespace) -> int:
+    import json
+
+    from rtidp.envs.demos import collect_to_file
+
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        print(f"error: {out} exists; pass --overwrite to replace it", file=sys.stderr)
+        return 2
+    stats = collect_to_file(args.task, args.episodes, out, seed_start=args.seed_start, workers=args.workers)
+    d = stats.as_dict()
+    print(f"{args.task}: kept {d['succeeded']} of {d['attempted']} expert episodes (success rate {d['success_rate']:.3f}), "
+          f"mean length {d['mean_length']} steps, {d['episodes_per_s']} episodes/s over {d['wall_s']} s; wrote {out}")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({"task": args.task, "out": str(out), "workers": args.workers,
+                                               "seed_start": args.seed_start, **d}, indent=2) + "\n")
+    return 0
+
+
 def cmd_tune_k(args: argparse.Namespace) -> int:
     import torch
 
@@ -129,7 +149,8 @@ def cmd_tune_k(args: argparse.Namespace) -> int:
     if args.dataset:
         policy.cfg.data.path = args.dataset
     result = tune_k(policy, build_dataset(policy.cfg), args.tolerance, candidates=range(0, args.max_k + 1),
-                    n_pairs=args.pairs, seed=args.seed, criterion=args.criterion, split=args.split)
+                    n_pairs=args.pairs, seed=args.seed, criterion=args.criterion, split=args.split,
+                    clip_factor=args.clip_factor)
     print(format_table(result))
     save_steps(result, args.out)
     print(f"wrote {args.out}: rti_steps {result.rti_steps} (use: rtidp eval --sampler rti --rti-steps-file {args.out})")
@@ -220,7 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--n-action-steps", type=int, help="actions executed per prediction (default 8; RTI 1)")
     e.add_argument("--episodes", type=int, default=50)
     e.add_argument("--seed-start", type=int, default=100000)
-    e.add_argument("--max-steps", type=int, default=300, help="episode cap in env steps")
+    e.add_argument("--max-steps", type=int, help="episode cap in env steps (default: the task's, Push-T 300, Lift/Can 400)")
     e.add_argument("--workers", type=int, default=2, help="worker processes")
     e.add_argument("--batch", type=int, default=1, help="episodes per policy call inside a worker")
     e.add_argument("--start", default="dp", choices=["dp", "gym"], help="Diffusion Policy's start states or gym-pusht's")
@@ -228,6 +249,16 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--video", help="write GIFs of the first --video-episodes episodes into this folder")
     e.add_argument("--video-episodes", type=int, default=2)
     e.set_defaults(func=cmd_eval)
+
+    d = sub.add_parser("demos", help="scripted-expert demonstrations in robosuite, written as robomimic hdf5")
+    d.add_argument("task", choices=["lift_lowdim", "can_lowdim"])
+    d.add_argument("--episodes", type=int, default=200, help="successful demonstrations to keep")
+    d.add_argument("--out", required=True, help="output .hdf5 file")
+    d.add_argument("--workers", type=int, default=2)
+    d.add_argument("--seed-start", type=int, default=0, help="first reset seed (evaluation uses 100000..)")
+    d.add_argument("--overwrite", action="store_true")
+    d.add_argument("--json", help="write the collection figures here")
+    d.set_defaults(func=cmd_demos)
 
     k = sub.add_parser("tune-k", help="choose RTI's start step K' offline (contraction analysis + empirical error)")
     k.add_argument("--checkpoint", help="policy checkpoint (default: the bundled Push-T policy)")
@@ -240,6 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--seed", type=int, default=0)
     k.add_argument("--threads", type=int, default=2)
     k.add_argument("--dataset", help="override the dataset path")
+    k.add_argument("--clip-factor", type=float, help="snap the guess's discrete dims to +-1/factor, as RTI-clip does")
     k.add_argument("--out", default="results/rti_steps.json", help="where to write the chosen step list")
     k.set_defaults(func=cmd_tune_k)
 

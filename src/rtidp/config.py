@@ -37,7 +37,11 @@ class DataConfig:
     max_train_episodes: int | None = None
 
     def resolved_path(self) -> Path:
-        return Path(self.path) if self.path else default_pusht_zarr()
+        """The dataset path; a relative one is taken from the working directory, else from the repository root."""
+        if not self.path:
+            return default_pusht_zarr()
+        p = Path(self.path)
+        return p if p.is_absolute() or p.exists() or not (REPO_ROOT / p).exists() else REPO_ROOT / p
 
 
 @dataclass

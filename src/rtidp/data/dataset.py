@@ -8,7 +8,9 @@ import numpy as np
 import torch
 
 from rtidp.config import PolicyConfig
+from rtidp.envs.robosuite_lowdim import OBS_KEYS, TASKS as ROBOMIMIC_TASKS
 from rtidp.data.replay import DatasetError, ReplayBuffer, pusht_lowdim_obs
+from rtidp.data.robomimic_hdf5 import LowdimDemos, read_lowdim
 from rtidp.data.windows import downsample_mask, val_mask, window_indices
 
 
@@ -28,18 +30,34 @@ class WindowDataset:
         return self.obs[rows], self.action[rows]
 
 
-def load_task_arrays(cfg: PolicyConfig) -> tuple[ReplayBuffer, np.ndarray, np.ndarray]:
-    """Observation and action arrays of the configured task, checked against the model's dimensions."""
-    if cfg.task != "pusht_state":
-        raise DatasetError(f"unknown task {cfg.task!r}; available: 'pusht_state'")
-    buffer = ReplayBuffer(cfg.data.resolved_path())
-    obs = pusht_lowdim_obs(buffer)
-    action = buffer.get("action").astype(np.float32)
+def load_task_arrays(cfg: PolicyConfig) -> tuple[ReplayBuffer | LowdimDemos, np.ndarray, np.ndarray]:
+    """Observation and action arrays of the configured task, checked against the model's dimensions.
+
+    pusht_state reads Diffusion Policy's zarr replay buffer; the robosuite tasks read a robomimic hdf5 file
+    (ours from `rtidp demos`, or a real robomimic low_dim.hdf5) with DP's low-dim observation keys.
+    """
+    if cfg.task == "pusht_state":
+        buffer: ReplayBuffer | LowdimDemos = ReplayBuffer(cfg.data.resolved_path())
+        obs = pusht_lowdim_obs(buffer)  # type: ignore[arg-type]
+        action = buffer.get("action").astype(np.float32)  # type: ignore[union-attr]
+    elif cfg.task in ROBOMIMIC_TASKS:
+        if not cfg.data.path:
+            raise DatasetError(f"task {cfg.task!r} needs data.path: a robomimic hdf5 file (make one with `rtidp demos`)")
+        buffer = read_lowdim(cfg.data.resolved_path(), OBS_KEYS)
+        obs, action = buffer.obs, buffer.action
+    else:
+        raise DatasetError(f"unknown task {cfg.task!r}; available: {['pusht_state', *ROBOMIMIC_TASKS]}")
     for name, arr, dim in (("obs", obs, cfg.model.obs_dim), ("action", action, cfg.model.action_dim)):
         if arr.shape[-1] != dim:
             raise DatasetError(f"{buffer.path}: {name} has {arr.shape[-1]} dims, config model.{name}_dim is {dim}")
         if not np.isfinite(arr).all():
             raise DatasetError(f"{buffer.path}: {name} contains NaN or inf")
+    for d in cfg.discrete.dims:
+        if not 0 <= d < action.shape[-1]:
+            raise DatasetError(f"config discrete.dims has {d}, but actions have {action.shape[-1]} dims")
+        values = np.unique(action[:, d])
+        if not np.all(np.isin(values, (-1.0, 1.0))):
+            raise DatasetError(f"{buffer.path}: discrete action dim {d} must hold only -1/+1, found {values[:8]}")
     return buffer, obs, action
 
 

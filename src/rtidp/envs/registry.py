@@ -4,10 +4,33 @@ from __future__ import annotations
 
 import gymnasium as gym
 
+PUSHT_MAX_STEPS = 300
 
-def make_env(task: str, start: str = "dp", max_episode_steps: int = 300) -> gym.Env:
+
+def available_tasks() -> list[str]:
+    from rtidp.envs.robosuite_lowdim import TASKS
+
+    return ["pusht_state", *TASKS]
+
+
+def default_max_steps(task: str) -> int:
+    """Diffusion Policy's episode cap for the task."""
+    if task == "pusht_state":
+        return PUSHT_MAX_STEPS
+    from rtidp.envs.robosuite_lowdim import task_spec
+
+    return task_spec(task).max_steps
+
+
+def make_env(task: str, start: str = "dp", max_episode_steps: int | None = None) -> gym.Env:
+    """The task's gymnasium env; `start` only applies to Push-T (DP's or gym-pusht's start states)."""
+    if task not in available_tasks():
+        raise ValueError(f"no simulator for task {task!r}; available: {available_tasks()}")
+    steps = max_episode_steps or default_max_steps(task)
     if task == "pusht_state":
         from rtidp.envs.pusht import PushTKeypointsEnv
 
-        return PushTKeypointsEnv(start=start, max_episode_steps=max_episode_steps)
-    raise ValueError(f"no simulator for task {task!r}; available: 'pusht_state'")
+        return PushTKeypointsEnv(start=start, max_episode_steps=steps)  # type: ignore[arg-type]
+    from rtidp.envs.robosuite_lowdim import RobosuiteLowdimEnv
+
+    return RobosuiteLowdimEnv(task, max_episode_steps=steps)

@@ -20,11 +20,12 @@ from rtidp.sampling.factory import SamplerSpec
 
 @dataclass(frozen=True)
 class Row:
-    """One compared configuration: a sampler and how many actions run per prediction."""
+    """One compared configuration: a sampler, how many actions run per prediction, and (optionally) its own policy."""
 
     name: str
     spec: SamplerSpec
     n_action_steps: int
+    checkpoint: str | None = None  # None: the comparison's checkpoint
 
 
 def default_rows(auto_steps: list[int] | None) -> list[Row]:
@@ -61,7 +62,7 @@ def compare(
     workers: int = 2,
     latency_calls: int = 100,
     threads: int = 2,
-    max_steps: int = 300,
+    max_steps: int | None = None,
     progress: bool = True,
     backend: str = "eager",
 ) -> list[dict[str, Any]]:
@@ -74,16 +75,20 @@ def compare(
     bar = tqdm(total=len(rows) * (n_episodes + 1), desc="compare", unit="ep", dynamic_ncols=True, disable=not progress)
     for row in rows:
         bar.set_postfix_str(row.name)
-        cfg = EvalConfig(checkpoint=checkpoint, sampler=row.spec, n_episodes=n_episodes, seed_start=seed_start,
-                         n_action_steps=row.n_action_steps, workers=workers, batch=batch, max_steps=max_steps)
+        cfg = EvalConfig(checkpoint=row.checkpoint or checkpoint, sampler=row.spec, n_episodes=n_episodes,
+                         seed_start=seed_start, n_action_steps=row.n_action_steps, workers=workers, batch=batch,
+                         max_steps=max_steps)
         summary = evaluate(cfg, progress=False)
         bar.update(n_episodes)
-        results.append({"name": row.name, "score": summary})
+        results.append({"name": row.name, "checkpoint": cfg.checkpoint, "score": summary})
     torch.set_num_threads(threads)
-    policy = load_policy(checkpoint)
-    obs = observation_sample(checkpoint)
+    loaded: dict[str, tuple[Any, torch.Tensor]] = {}
     for res, row in zip(results, rows):
         bar.set_postfix_str(f"latency {row.name}")
+        ckpt = res["checkpoint"]
+        if ckpt not in loaded:
+            loaded[ckpt] = (load_policy(ckpt), observation_sample(ckpt))
+        policy, obs = loaded[ckpt]
         calls = latency_calls if row.spec.kind == "rti" or (row.spec.num_inference_steps or 100) < 50 else max(20, latency_calls // 5)
         res["latency"] = bench(policy, [row.spec], batches=(1,), backend=backend, n_calls=calls, warmup=5, obs=obs)[0]
         bar.update(1)
@@ -95,15 +100,19 @@ def compare(
 
 
 def format_markdown(results: list[dict[str, Any]], header: str = "") -> str:
+    """The comparison table; a policy column appears when rows use different checkpoints."""
+    with_policy = len({r.get("checkpoint") for r in results}) > 1
     lines = [header] if header else []
     lines += [
-        "| sampler | actions/pred | score (mean ± std) | success | NFE/pred (steady) | pred ms median | pred ms p90 | speed-up vs DP |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| sampler |" + (" policy |" if with_policy else "")
+        + " actions/pred | score (mean ± std) | success | NFE/pred (steady) | pred ms median | pred ms p90 | speed-up vs DP |",
+        "|---|" + ("---|" if with_policy else "") + "---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in results:
         s, lat = r["score"], r["latency"]
+        policy = f" {Path(r['checkpoint']).stem} |" if with_policy else ""
         lines.append(
-            f"| {r['name']} | {s['n_action_steps']} | {s['score_mean']:.3f} ± {s['score_std']:.3f} | "
+            f"| {r['name']} |{policy} {s['n_action_steps']} | {s['score_mean']:.3f} ± {s['score_std']:.3f} | "
             f"{s['success_rate']:.2f} | {lat['nfe']:.0f} | {lat['pred_ms_median']:.2f} | "
             f"{lat['pred_ms_p90']:.2f} | {r['speedup_vs_dp']:.1f}x |"
         )

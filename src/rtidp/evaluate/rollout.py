@@ -7,6 +7,7 @@ simulator's.
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing as mp
 import os
 import time
@@ -18,7 +19,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from rtidp.envs.registry import make_env
+from rtidp.envs.registry import default_max_steps, make_env
 from rtidp.evaluate.history import ObsHistory
 from rtidp.model.checkpoint import load_policy
 from rtidp.model.policy import DiffusionPolicy
@@ -33,7 +34,7 @@ class EvalConfig:
     sampler: SamplerSpec = field(default_factory=SamplerSpec)
     n_episodes: int = 50
     seed_start: int = 100000
-    max_steps: int = 300
+    max_steps: int | None = None  # None: the task's own cap (Push-T 300, Lift/Can 400)
     n_action_steps: int = 8  # actions executed per prediction (RTI: 1)
     workers: int = 2
     batch: int = 1
@@ -147,6 +148,10 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
     if cfg.n_episodes < 1:
         raise ValueError("n_episodes must be >= 1")
     policy = load_policy(cfg.checkpoint)  # validate before spawning workers
+    if cfg.max_steps is None:
+        cfg = dataclasses.replace(cfg, max_steps=default_max_steps(policy.cfg.task))
+    if cfg.video_dir and policy.cfg.task != "pusht_state":
+        raise ValueError(f"videos are only recorded for pusht_state; {policy.cfg.task} runs without a renderer")
     seeds = cfg.seeds()
     groups = [seeds[i : i + cfg.batch] for i in range(0, len(seeds), cfg.batch)]
     results: list[ChunkResult] = []

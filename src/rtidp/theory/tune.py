@@ -45,6 +45,7 @@ import torch
 
 from rtidp.data.dataset import WindowDataset
 from rtidp.model.policy import DiffusionPolicy
+from rtidp.sampling.discrete import clip_guess
 from rtidp.sampling.full import FullSampler
 from rtidp.sampling.rti import parse_steps, shift_chunk
 from rtidp.theory.contraction import cumulative_factors, step_factors
@@ -178,8 +179,11 @@ def tune_k(
     split: str = "val",
     n_iter: int = 10,
     n_lipschitz: int = 16,
+    clip_factor: float | None = None,
 ) -> TuneResult:
     """Fill the K' table on up to `n_pairs` random consecutive pairs of the `split` windows and choose K'.
+
+    `clip_factor` snaps the guess's discrete dims as RTI-clip does (for policies trained on raw gripper values).
 
     Cost in network calls at batch n_pairs: 3 x K (three full denoises) + sum(K' + 1) over candidates,
     plus 2 x (max K' + 1) power iterations of `n_iter` jvp+vjp at batch n_lipschitz for L_k and m_k.
@@ -212,6 +216,8 @@ def tune_k(
 
     prev, _ = _denoise(sampler, policy, start_noise(0), cond_t, full, 3 * seed)
     guess = shift_chunk(prev, 1)
+    if clip_factor and policy.cfg.discrete.dims:  # RTI-clip's guess, as the sampler builds it
+        guess = clip_guess(guess, policy.cfg.discrete.dims, clip_factor)
     target, states = _denoise(sampler, policy, start_noise(1), cond_next, full, 3 * seed + 1, record=ks)
     other, _ = _denoise(sampler, policy, start_noise(2), cond_next, full, 3 * seed + 2)
     floor = _rms(other, target)

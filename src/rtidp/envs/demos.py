@@ -1,0 +1,152 @@
+"""Collect scripted-expert demonstrations in robosuite and keep the successful ones, robomimic-style.
+
+Seeds are tried in order from `seed_start`; episode `seed` uses env reset seed `seed` and expert style seed
+`seed + STYLE_SEED_OFFSET`, so a file is the same whatever the number of workers.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from rtidp.data.robomimic_hdf5 import Demo, write_demos
+from rtidp.envs.robosuite_lowdim import env_args_json
+
+STYLE_SEED_OFFSET = 1_000_000
+CHUNK = 8  # seeds per work item
+
+
+@dataclass
+class CollectStats:
+    attempted: int
+    succeeded: int
+    wall_s: float
+    mean_length: float
+
+    @property
+    def success_rate(self) -> float:
+        return self.succeeded / max(1, self.attempted)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"attempted": self.attempted, "succeeded": self.succeeded, "success_rate": round(self.success_rate, 4),
+                "wall_s": round(self.wall_s, 1), "episodes_per_s": round(self.attempted / max(self.wall_s, 1e-9), 3),
+                "mean_length": round(self.mean_length, 1)}
+
+
+def run_expert_episode(env: Any, task: str, seed: int) -> tuple[Demo, bool]:
+    """One expert episode from reset seed `seed`: the recorded demo and whether it succeeded."""
+    from rtidp.envs.experts import make_expert
+
+    env.reset(seed=seed)
+    expert = make_expert(task, env, np.random.default_rng(seed + STYLE_SEED_OFFSET))
+    obs: dict[str, list[np.ndarray]] = {}
+    actions, states, rewards = [], [], []
+    xml = env.model_xml()
+    success = False
+    for _ in range(env.max_episode_steps):
+        for k, v in env.obs_dict().items():
+            obs.setdefault(k, []).append(v)
+        states.append(env.flat_state())
+        action = expert.act()
+        _, reward, terminated, truncated, info = env.step(action)
+        actions.append(action)
+        rewards.append(reward)
+        if terminated or truncated:
+            success = bool(info["is_success"])
+            break
+    n = len(actions)
+    dones = np.zeros(n, dtype=np.int64)
+    dones[-1] = 1
+    demo = Demo(obs={k: np.stack(v) for k, v in obs.items()}, actions=np.stack(actions), states=np.stack(states),
+                rewards=np.asarray(rewards), dones=dones, model_file=xml, attrs={"seed": seed})
+    return demo, success
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init(task: str) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    from rtidp.envs.robosuite_lowdim import RobosuiteLowdimEnv
+
+    _WORKER["env"] = RobosuiteLowdimEnv(task)
+    _WORKER["task"] = task
+
+
+def _work(seeds: list[int]) -> list[tuple[Demo, bool]]:
+    return [run_expert_episode(_WORKER["env"], _WORKER["task"], s) for s in seeds]
+
+
+def collect(task: str, n_episodes: int, seed_start: int = 0, workers: int = 2, max_attempts: int | None = None,
+            progress: bool = True) -> tuple[list[Demo], CollectStats, str]:
+    """`n_episodes` successful demos (seed order), the collection figures and the env_args JSON."""
+    if n_episodes < 1:
+        raise ValueError("n_episodes must be >= 1")
+    max_attempts = max_attempts or 3 * n_episodes + 10
+    chunks = [list(range(s, min(s + CHUNK, seed_start + max_attempts))) for s in range(seed_start, seed_start + max_attempts, CHUNK)]
+    kept: list[Demo] = []
+    attempted, lengths = 0, []
+    t0 = time.perf_counter()
+    bar = tqdm(total=n_episodes, desc=f"demos {task}", unit="demo", disable=not progress, dynamic_ncols=True)
+
+    def take(results: list[tuple[Demo, bool]]) -> bool:
+        nonlocal attempted
+        for demo, ok in results:
+            if len(kept) >= n_episodes:
+                return True
+            attempted += 1
+            lengths.append(len(demo))
+            if ok:
+                kept.append(demo)
+                bar.update(1)
+        bar.set_postfix(success=f"{len(kept) / max(1, attempted):.2f}")
+        return len(kept) >= n_episodes
+
+    if workers <= 1:
+        _init(task)
+        for c in chunks:
+            if take(_work(c)):
+                break
+        env = _WORKER["env"]
+    else:
+        with mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(task,)) as pool:
+            for res in pool.imap(_work, chunks):  # ordered: the kept demos don't depend on timing
+                if take(res):
+                    pool.terminate()
+                    break
+        from rtidp.envs.robosuite_lowdim import RobosuiteLowdimEnv
+
+        env = RobosuiteLowdimEnv(task)
+    bar.close()
+    if len(kept) < n_episodes:
+        raise RuntimeError(f"only {len(kept)} of {attempted} expert episodes succeeded; wanted {n_episodes}")
+    stats = CollectStats(attempted, len(kept), time.perf_counter() - t0, float(np.mean(lengths)))
+    env_args = env_args_json(env.spec_.env_name, _jsonable(env.env_kwargs))
+    return kept, stats, env_args
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+def collect_to_file(task: str, n_episodes: int, out: str | Path, seed_start: int = 0, workers: int = 2,
+                    progress: bool = True) -> CollectStats:
+    demos, stats, env_args = collect(task, n_episodes, seed_start, workers, progress=progress)
+    write_demos(out, demos, env_args)
+    return stats
