@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from rtidp.evaluate.compare import Row, compare, format_markdown, write_outputs
-from rtidp.evaluate.rollout import EvalConfig, evaluate
+from rtidp.evaluate.rollout import EvalConfig, evaluate, group_per_worker
 from rtidp.sampling.factory import SamplerSpec
 from rtidp.theory.tune import load_steps
 
@@ -30,7 +30,7 @@ CLIP_FACTOR = 10.0
 def success(checkpoint: str, spec: SamplerSpec, n_action: int, episodes: int, seed_start: int, workers: int,
             max_steps: int | None = None) -> dict:
     cfg = EvalConfig(checkpoint=checkpoint, sampler=spec, n_episodes=episodes, seed_start=seed_start,
-                     n_action_steps=n_action, workers=workers, batch=-(-episodes // workers), max_steps=max_steps)
+                     n_action_steps=n_action, workers=workers, batch=group_per_worker(episodes, workers), max_steps=max_steps)
     s = evaluate(cfg, progress=False)
     return {"sampler": spec.label, "spec": spec.to_dict(), "checkpoint": checkpoint, "n_action_steps": n_action,
             "success_rate": s["success_rate"], "nfe": s["nfe_per_prediction"], "wall_s": s["eval_wall_time_s"],

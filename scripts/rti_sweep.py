@@ -13,7 +13,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from rtidp.evaluate.rollout import EvalConfig, evaluate
+from rtidp.evaluate.rollout import EvalConfig, evaluate, group_per_worker
 from rtidp.sampling.factory import SamplerSpec
 
 VARIANTS: list[tuple[str, SamplerSpec, int]] = [
@@ -46,7 +46,7 @@ def main() -> None:
     rows = []
     for name, spec, n_act in tqdm(chosen, desc="sweep", unit="variant"):
         cfg = EvalConfig(checkpoint=args.checkpoint, sampler=spec, n_episodes=args.episodes, seed_start=args.seed_start,
-                         n_action_steps=n_act, workers=args.workers, batch=-(-args.episodes // args.workers))
+                         n_action_steps=n_act, workers=args.workers, batch=group_per_worker(args.episodes, args.workers))
         s = evaluate(cfg, progress=False)
         rows.append({"name": name, "n_action_steps": n_act, "spec": spec.to_dict(), "score_mean": s["score_mean"],
                      "score_std": s["score_std"], "success_rate": s["success_rate"],

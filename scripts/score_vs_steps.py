@@ -10,7 +10,7 @@ import argparse
 import json
 from pathlib import Path
 
-from rtidp.evaluate.rollout import EvalConfig, evaluate
+from rtidp.evaluate.rollout import EvalConfig, evaluate, group_per_worker
 from rtidp.sampling.factory import SamplerSpec
 
 
@@ -35,7 +35,7 @@ def main() -> None:
         step = int(load_policy(ck).info.get("step", -1))  # type: ignore[attr-defined]
         cfg = EvalConfig(checkpoint=str(ck), sampler=SamplerSpec("ddpm"), n_episodes=args.episodes,
                          seed_start=args.seed_start, workers=args.workers,
-                         batch=-(-args.episodes // args.workers))
+                         batch=group_per_worker(args.episodes, args.workers))
         s = evaluate(cfg, progress=True)
         rows.append({"step": step, "checkpoint": ck.name, "score_mean": s["score_mean"], "score_std": s["score_std"],
                      "success_rate": s["success_rate"], "n_episodes": s["n_episodes"]})

@@ -16,7 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from rtidp.data.robomimic_hdf5 import Demo, write_demos
-from rtidp.envs.robosuite_lowdim import env_args_json
+from rtidp.envs.robosuite_lowdim import env_args_json, resolve_env_kwargs, task_spec
 
 STYLE_SEED_OFFSET = 1_000_000
 CHUNK = 8  # seeds per work item
@@ -115,21 +115,17 @@ def collect(task: str, n_episodes: int, seed_start: int = 0, workers: int = 2, m
         for c in chunks:
             if take(_work(c)):
                 break
-        env = _WORKER["env"]
     else:
         with mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(task,)) as pool:
             for res in pool.imap(_work, chunks):  # ordered: the kept demos don't depend on timing
                 if take(res):
                     pool.terminate()
                     break
-        from rtidp.envs.robosuite_lowdim import RobosuiteLowdimEnv
-
-        env = RobosuiteLowdimEnv(task)
     bar.close()
     if len(kept) < n_episodes:
         raise RuntimeError(f"only {len(kept)} of {attempted} expert episodes succeeded; wanted {n_episodes}")
     stats = CollectStats(attempted, len(kept), time.perf_counter() - t0, float(np.mean(lengths)))
-    env_args = env_args_json(env.spec_.env_name, _jsonable(env.env_kwargs))
+    env_args = env_args_json(task_spec(task).env_name, _jsonable(resolve_env_kwargs()))  # what the workers' envs used
     return kept, stats, env_args
 
 

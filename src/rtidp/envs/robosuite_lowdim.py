@@ -80,6 +80,17 @@ def default_env_kwargs() -> dict[str, Any]:
     }
 
 
+def resolve_env_kwargs(env_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
+    """`default_env_kwargs()` overridden by `env_kwargs`, with a pre-1.5 (robomimic v1.4) controller config converted."""
+    require_robosuite()
+    from robosuite.controllers.composite.composite_controller_factory import refactor_composite_controller_config
+
+    kwargs = {**default_env_kwargs(), **copy.deepcopy(env_kwargs or {})}
+    robots = kwargs["robots"] if isinstance(kwargs["robots"], list) else [kwargs["robots"]]
+    kwargs["controller_configs"] = refactor_composite_controller_config(kwargs["controller_configs"], robots[0], ["right"])
+    return kwargs
+
+
 def env_args_json(env_name: str, env_kwargs: dict[str, Any]) -> str:
     """robomimic's `data.attrs["env_args"]`: env name, env type and the kwargs to rebuild the env."""
     return json.dumps({"env_name": env_name, "type": ROBOSUITE_ENV_TYPE, "env_kwargs": env_kwargs})
@@ -108,16 +119,11 @@ class RobosuiteLowdimEnv(gym.Env):
 
     def __init__(self, task: str, max_episode_steps: int | None = None, env_kwargs: dict[str, Any] | None = None) -> None:
         suite = require_robosuite()
-        from robosuite.controllers.composite.composite_controller_factory import refactor_composite_controller_config
-
         self.spec_ = task_spec(task)
         self.task = task
         self.max_episode_steps = max_episode_steps or self.spec_.max_steps
-        kwargs = {**default_env_kwargs(), **copy.deepcopy(env_kwargs or {})}
-        robots = kwargs["robots"] if isinstance(kwargs["robots"], list) else [kwargs["robots"]]
-        kwargs["controller_configs"] = refactor_composite_controller_config(kwargs["controller_configs"], robots[0], ["right"])
-        self.env_kwargs = kwargs
-        self.sim_env = suite.make(self.spec_.env_name, **kwargs)
+        self.env_kwargs = resolve_env_kwargs(env_kwargs)
+        self.sim_env = suite.make(self.spec_.env_name, **self.env_kwargs)
         low, high = self.sim_env.action_spec
         if low.shape != (7,):
             raise ValueError(f"{self.spec_.env_name}: expected a 7-d action, robosuite reports {low.shape}")

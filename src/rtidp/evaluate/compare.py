@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
-from rtidp.evaluate.rollout import EvalConfig, evaluate
+from rtidp.evaluate.rollout import EvalConfig, evaluate, group_per_worker
 from rtidp.sampling.factory import SamplerSpec
 
 
@@ -70,7 +70,7 @@ def compare(
     from rtidp.evaluate.bench import bench
     from rtidp.model.checkpoint import load_policy
 
-    batch = max(1, -(-n_episodes // workers))  # one batched group per worker
+    batch = group_per_worker(n_episodes, workers)
     results = []
     bar = tqdm(total=len(rows) * (n_episodes + 1), desc="compare", unit="ep", dynamic_ncols=True, disable=not progress)
     for row in rows:

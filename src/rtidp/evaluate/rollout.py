@@ -51,6 +51,11 @@ class EvalConfig:
         return self.threads_per_worker or max(1, (os.cpu_count() or 1) // max(1, self.workers))
 
 
+def group_per_worker(n_episodes: int, workers: int) -> int:
+    """The `batch` that gives each worker one batched group of episodes (fast scoring)."""
+    return max(1, -(-n_episodes // max(1, workers)))
+
+
 @dataclass
 class EpisodeResult:
     seed: int
