@@ -3,7 +3,8 @@
 1. Search (tuning seeds, default 200000..): DP's success on those seeds, then RTI-clip (factor 10, raw-gripper
    policy) and RTI-scale (policy trained on gripper/10) over step lists [K'..0] of growing length, plus the
    automatic K' of `rtidp tune-k` for each policy; each strategy keeps the smallest list whose success is within
-   `--tolerance` (0.05) of DP's.
+   `--tolerance` (0.05) of DP's, found by bisection over the candidates (success assumed to grow with K').
+   Finished evaluations are recorded in runs/eval_cache/<task>.jsonl, so an interrupted search resumes.
 2. Report (held-out seeds, default 100000..): one `compare` run of DP, DDIM with each chosen step count, and the
    chosen RTI-clip / RTI-scale lists, with success, NFE and batch-1 prediction times.
 
@@ -18,6 +19,7 @@ import platform
 import time
 from pathlib import Path
 
+from rtidp.evaluate.cache import EvalCache, eval_key
 from rtidp.evaluate.compare import Row, compare, format_markdown, write_outputs
 from rtidp.evaluate.rollout import EvalConfig, evaluate, group_per_worker
 from rtidp.sampling.factory import SamplerSpec
@@ -28,37 +30,52 @@ CLIP_FACTOR = 10.0
 
 
 def success(checkpoint: str, spec: SamplerSpec, n_action: int, episodes: int, seed_start: int, workers: int,
-            max_steps: int | None = None) -> dict:
+            max_steps: int | None = None, cache: EvalCache | None = None) -> dict:
+    key = eval_key(checkpoint, spec.to_dict(), n_action, episodes, seed_start, max_steps)
+    if cache is not None and (hit := cache.get(key)) is not None:
+        return hit
     cfg = EvalConfig(checkpoint=checkpoint, sampler=spec, n_episodes=episodes, seed_start=seed_start,
                      n_action_steps=n_action, workers=workers, batch=group_per_worker(episodes, workers), max_steps=max_steps)
     s = evaluate(cfg, progress=False)
-    return {"sampler": spec.label, "spec": spec.to_dict(), "checkpoint": checkpoint, "n_action_steps": n_action,
-            "success_rate": s["success_rate"], "nfe": s["nfe_per_prediction"], "wall_s": s["eval_wall_time_s"],
-            "mean_steps": sum(e["steps"] for e in s["episodes"]) / len(s["episodes"])}
+    r = {"sampler": spec.label, "spec": spec.to_dict(), "checkpoint": checkpoint, "n_action_steps": n_action,
+         "success_rate": s["success_rate"], "nfe": s["nfe_per_prediction"], "wall_s": s["eval_wall_time_s"],
+         "mean_steps": sum(e["steps"] for e in s["episodes"]) / len(s["episodes"])}
+    if cache is not None:
+        cache.put(key, r)
+    return r
 
 
 def search(name: str, checkpoint: str, clip: float | None, auto: list[int] | None, target: float, args) -> dict:
-    """Smallest step list (by NFE) whose success reaches `target`; the auto K' list is one candidate."""
+    """Smallest step list (by NFE) whose success reaches `target`, by bisection over the candidates sorted by
+    length (success is taken to grow with the list: each 50-episode robosuite evaluation costs minutes here);
+    the auto K' list is one candidate. If none reaches the target, the best one tried is kept."""
     lists = [tuple(range(int(k), -1, -1)) for k in args.ks.split(",")]
     if auto and tuple(auto) not in lists:
         lists.append(tuple(auto))
-    lists.sort(key=len)
-    tried = []
-    chosen = None
-    for steps in lists:
+    lists = sorted(set(lists), key=len)
+    tried, lo, hi, first_met = [], 0, len(lists) - 1, None
+    while lo <= hi:
+        mid = (lo + hi) // 2
+        steps = lists[mid]
         r = success(checkpoint, SamplerSpec("rti", rti_steps=steps, clip_factor=clip), 1, args.episodes,
-                    args.tune_seed_start, args.workers, args.max_steps)
+                    args.tune_seed_start, args.workers, args.max_steps, args.cache)
         r["auto"] = bool(auto) and tuple(auto) == steps
         tried.append(r)
+        met = r["success_rate"] >= target - 1e-9
         print(f"  {name} {list(steps)}: success {r['success_rate']:.2f} (target {target:.2f}){' [auto]' if r['auto'] else ''}",
               flush=True)
-        if r["success_rate"] >= target - 1e-9:
-            chosen = list(steps)
-            break
-    if chosen is None:  # none reached the target: keep the best
+        if met:
+            first_met, hi = mid, mid - 1
+        else:
+            lo = mid + 1
+    tried.sort(key=lambda r: len(r["spec"]["rti_steps"]))
+    if first_met is not None:
+        chosen = list(lists[first_met])
+    else:
         best = max(tried, key=lambda r: (r["success_rate"], -len(r["spec"]["rti_steps"])))
         chosen = list(best["spec"]["rti_steps"])
-    return {"strategy": name, "chosen": chosen, "met": any(r["success_rate"] >= target - 1e-9 for r in tried), "tried": tried}
+    return {"strategy": name, "chosen": chosen, "met": first_met is not None, "tried": tried,
+            "candidates": [list(x) for x in lists]}
 
 
 def search_markdown(search_out: dict) -> str:
@@ -90,7 +107,9 @@ def main() -> None:
     ap.add_argument("--ks", default=",".join(map(str, CANDIDATE_KS)), help="candidate K' (lists [K'..0])")
     ap.add_argument("--max-steps", type=int, help="episode cap (default: the task's, 400)")
     ap.add_argument("--out", help="default results/robomimic_<task>")
+    ap.add_argument("--no-cache", action="store_true", help="re-run search evaluations recorded in runs/eval_cache/<task>.jsonl")
     args = ap.parse_args()
+    args.cache = EvalCache(None if args.no_cache else Path(f"runs/eval_cache/{args.task}.jsonl"))
     raw = args.raw or f"checkpoints/{args.task}.safetensors"
     scaled = args.scaled or f"checkpoints/{args.task}_scale.safetensors"
     out = Path(args.out or f"results/robomimic_{args.task}")
@@ -105,7 +124,8 @@ def main() -> None:
             print(f"note: {f} not found (run rtidp tune-k); searching without the automatic K' candidate")
 
     print(f"search on seeds {args.tune_seed_start}..{args.tune_seed_start + args.episodes - 1}", flush=True)
-    dp_tune = success(raw, SamplerSpec("ddpm"), 8, args.episodes, args.tune_seed_start, args.workers, args.max_steps)
+    dp_tune = success(raw, SamplerSpec("ddpm"), 8, args.episodes, args.tune_seed_start, args.workers, args.max_steps,
+                      args.cache)
     target = dp_tune["success_rate"] - args.tolerance
     print(f"  DP success {dp_tune['success_rate']:.2f} -> target {target:.2f}", flush=True)
     clip = search("RTI-clip", raw, CLIP_FACTOR, auto["clip"], target, args)

@@ -96,3 +96,25 @@ def test_compare_end_to_end_writes_table_and_plot(tmp_path, monkeypatch):
     md = (tmp_path / "out" / "compare.md").read_text()
     assert md.count("\n| ") == 3 and "RTI" in md
     assert (tmp_path / "out" / "compare.png").stat().st_size > 5000
+
+
+def test_eval_cache_round_trip_and_key_follows_contents(tmp_path):
+    from rtidp.evaluate.cache import EvalCache, eval_key
+
+    ckpt = tmp_path / "p.safetensors"
+    ckpt.write_bytes(b"weights-a")
+    key = eval_key(ckpt, {"kind": "rti", "rti_steps": [2, 1, 0]}, 1, 50, 200000, None)
+    store = tmp_path / "cache" / "lift.jsonl"
+    cache = EvalCache(store)
+    assert cache.get(key) is None
+    cache.put(key, {"success_rate": 0.9})
+    with store.open("a") as f:
+        f.write('{"key": "cut sho')  # an interrupted write must not break the next load
+    reloaded = EvalCache(store)
+    assert reloaded.get(key) == {"success_rate": 0.9}
+    reloaded.put("next", {"success_rate": 0.5})  # written on its own line after the torn one
+    assert EvalCache(store).get("next") == {"success_rate": 0.5}
+    # same name, new contents (a retrained policy): a different key, so the old result is not reused
+    ckpt.write_bytes(b"weights-b")
+    assert eval_key(ckpt, {"kind": "rti", "rti_steps": [2, 1, 0]}, 1, 50, 200000, None) != key
+    assert eval_key(ckpt, {"kind": "rti", "rti_steps": [1, 0]}, 1, 50, 200000, None) != key

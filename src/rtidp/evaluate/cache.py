@@ -1,0 +1,47 @@
+"""A record of evaluations already run, so a long search interrupted mid-way resumes instead of starting over."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+
+def file_digest(path: str | Path) -> str:
+    """Short sha256 of a file: cached results follow a checkpoint's contents, not its name."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def eval_key(checkpoint: str | Path, *parts: Any) -> str:
+    """Cache key of one evaluation: the checkpoint's digest plus JSON-serialisable settings (sampler, seeds, ...)."""
+    return json.dumps([file_digest(checkpoint), *parts], sort_keys=True)
+
+
+class EvalCache:
+    """Append-only JSON-lines store of {key, result}; `path=None` keeps it in memory only."""
+
+    def __init__(self, path: str | Path | None) -> None:
+        self.path = Path(path) if path is not None else None
+        self.entries: dict[str, dict[str, Any]] = {}
+        if self.path is not None and self.path.is_file():
+            for n, line in enumerate(self.path.read_text().splitlines(), 1):
+                if not line.strip():
+                    continue
+                try:
+                    entry = json.loads(line)
+                    self.entries[entry["key"]] = entry["result"]
+                except (json.JSONDecodeError, KeyError, TypeError):
+                    # a line cut short by an interrupted write: skip it, that evaluation just runs again
+                    continue
+
+    def get(self, key: str) -> dict[str, Any] | None:
+        return self.entries.get(key)
+
+    def put(self, key: str, result: dict[str, Any]) -> None:
+        self.entries[key] = result
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            torn = self.path.is_file() and self.path.stat().st_size > 0 and not self.path.read_bytes().endswith(b"\n")
+            with self.path.open("a") as f:
+                f.write(("\n" if torn else "") + json.dumps({"key": key, "result": result}) + "\n")
