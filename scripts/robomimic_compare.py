@@ -45,14 +45,27 @@ def success(checkpoint: str, spec: SamplerSpec, n_action: int, episodes: int, se
     return r
 
 
-def search(name: str, checkpoint: str, clip: float | None, auto: list[int] | None, target: float, args) -> dict:
+def cached(checkpoint: str, steps: tuple[int, ...], clip: float | None, args) -> dict | None:
+    spec = SamplerSpec("rti", rti_steps=steps, clip_factor=clip)
+    return args.cache.get(eval_key(checkpoint, spec.to_dict(), 1, args.episodes, args.tune_seed_start, args.max_steps))
+
+
+def search(name: str, checkpoint: str, clip: float | None, auto: list[int] | None, target: float, args,
+           fixed: list[int] | None = None) -> dict:
     """Smallest step list (by NFE) whose success reaches `target`, by bisection over the candidates sorted by
     length (success is taken to grow with the list: each 50-episode robosuite evaluation costs minutes here);
-    the auto K' list is one candidate. If none reaches the target, the best one tried is kept."""
+    the auto K' list is one candidate. If none reaches the target, the best one tried is kept. `fixed` skips
+    the search (keeps that list and reports only the candidates already in the cache)."""
     lists = [tuple(range(int(k), -1, -1)) for k in args.ks.split(",")]
     if auto and tuple(auto) not in lists:
         lists.append(tuple(auto))
     lists = sorted(set(lists), key=len)
+    if fixed is not None:  # no search: report the candidates already evaluated, keep `fixed`
+        tried = [r for steps in lists if (r := cached(checkpoint, steps, clip, args)) is not None]
+        for r in tried:
+            r["auto"] = bool(auto) and list(auto) == list(r["spec"]["rti_steps"])
+        return {"strategy": name, "chosen": list(fixed), "met": None, "tried": tried, "fixed": True,
+                "candidates": [list(x) for x in lists]}
     tried, lo, hi, first_met = [], 0, len(lists) - 1, None
     while lo <= hi:
         mid = (lo + hi) // 2
@@ -90,6 +103,12 @@ def search_markdown(search_out: dict) -> str:
             st = list(r["spec"]["rti_steps"])
             lines.append(f"| {srch['strategy']} | {st} | {len(st)} | {r['success_rate']:.2f} | {r['mean_steps']:.1f} | "
                          f"{'yes' if r['auto'] else ''} | {'**yes**' if st == list(srch['chosen']) else ''} |")
+    for srch in search_out["searches"]:
+        if srch.get("fixed"):
+            lines.append(f"\n{srch['strategy']}: search skipped (--clip-k/--scale-k); {srch['chosen']} used; "
+                         "the rows above are its earlier evaluations from the cache.")
+        elif not srch["met"]:
+            lines.append(f"\n{srch['strategy']}: no candidate reached the target; the best one tried is kept.")
     return "\n".join(lines) + "\n"
 
 
@@ -107,6 +126,9 @@ def main() -> None:
     ap.add_argument("--ks", default=",".join(map(str, CANDIDATE_KS)), help="candidate K' (lists [K'..0])")
     ap.add_argument("--max-steps", type=int, help="episode cap (default: the task's, 400)")
     ap.add_argument("--out", help="default results/robomimic_<task>")
+    ap.add_argument("--clip-k", type=int, help="skip RTI-clip's search and use [K..0] (cached evaluations still listed)")
+    ap.add_argument("--scale-k", type=int, help="skip RTI-scale's search and use [K..0]")
+    ap.add_argument("--skip-rows", default="", help="comma-separated row kinds to leave out: dp-scaled, ddim-scale")
     ap.add_argument("--no-cache", action="store_true", help="re-run search evaluations recorded in runs/eval_cache/<task>.jsonl")
     args = ap.parse_args()
     args.cache = EvalCache(None if args.no_cache else Path(f"runs/eval_cache/{args.task}.jsonl"))
@@ -128,8 +150,9 @@ def main() -> None:
                       args.cache)
     target = dp_tune["success_rate"] - args.tolerance
     print(f"  DP success {dp_tune['success_rate']:.2f} -> target {target:.2f}", flush=True)
-    clip = search("RTI-clip", raw, CLIP_FACTOR, auto["clip"], target, args)
-    scale = search("RTI-scale", scaled, None, auto["scale"], target, args)
+    fixed = {k: None if v is None else list(range(v, -1, -1)) for k, v in (("clip", args.clip_k), ("scale", args.scale_k))}
+    clip = search("RTI-clip", raw, CLIP_FACTOR, auto["clip"], target, args, fixed["clip"])
+    scale = search("RTI-scale", scaled, None, auto["scale"], target, args, fixed["scale"])
     search_out = {"task": args.task, "tune_seed_start": args.tune_seed_start, "episodes": args.episodes,
                   "tolerance": args.tolerance, "dp": dp_tune, "target": target, "searches": [clip, scale],
                   "candidate_ks": args.ks}
@@ -145,6 +168,13 @@ def main() -> None:
     ]
     if len(c) != len(s):
         rows.insert(3, Row(f"DDIM-{len(c)} cold, 1 action", SamplerSpec("ddim", len(c)), 1, raw))
+    skip = {x.strip() for x in args.skip_rows.split(",") if x.strip()}
+    if unknown := skip - {"dp-scaled", "ddim-scale"}:
+        ap.error(f"--skip-rows: unknown row kinds {sorted(unknown)}")
+    if "dp-scaled" in skip:
+        rows = [r for r in rows if not r.name.endswith("scaled policy")]
+    if "ddim-scale" in skip and len(c) != len(s):
+        rows = [r for r in rows if r.name != f"DDIM-{len(s)} cold, 1 action"]
     results = compare(raw, rows, args.episodes, args.seed_start, args.workers, args.latency_calls,
                       max_steps=args.max_steps)
     header = (
