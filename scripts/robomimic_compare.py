@@ -29,9 +29,14 @@ CANDIDATE_KS = (0, 1, 2, 4, 6, 9, 12, 15, 18)
 CLIP_FACTOR = 10.0
 
 
+def success_key(checkpoint: str, spec: SamplerSpec, n_action: int, episodes: int, seed_start: int,
+                max_steps: int | None) -> str:
+    return eval_key(checkpoint, spec.to_dict(), n_action, episodes, seed_start, max_steps)
+
+
 def success(checkpoint: str, spec: SamplerSpec, n_action: int, episodes: int, seed_start: int, workers: int,
             max_steps: int | None = None, cache: EvalCache | None = None) -> dict:
-    key = eval_key(checkpoint, spec.to_dict(), n_action, episodes, seed_start, max_steps)
+    key = success_key(checkpoint, spec, n_action, episodes, seed_start, max_steps)
     if cache is not None and (hit := cache.get(key)) is not None:
         return hit
     cfg = EvalConfig(checkpoint=checkpoint, sampler=spec, n_episodes=episodes, seed_start=seed_start,
@@ -47,7 +52,7 @@ def success(checkpoint: str, spec: SamplerSpec, n_action: int, episodes: int, se
 
 def cached(checkpoint: str, steps: tuple[int, ...], clip: float | None, args) -> dict | None:
     spec = SamplerSpec("rti", rti_steps=steps, clip_factor=clip)
-    return args.cache.get(eval_key(checkpoint, spec.to_dict(), 1, args.episodes, args.tune_seed_start, args.max_steps))
+    return args.cache.get(success_key(checkpoint, spec, 1, args.episodes, args.tune_seed_start, args.max_steps))
 
 
 def search(name: str, checkpoint: str, clip: float | None, auto: list[int] | None, target: float, args,
@@ -131,6 +136,9 @@ def main() -> None:
     ap.add_argument("--skip-rows", default="", help="comma-separated row kinds to leave out: dp-scaled, ddim-scale")
     ap.add_argument("--no-cache", action="store_true", help="re-run search evaluations recorded in runs/eval_cache/<task>.jsonl")
     args = ap.parse_args()
+    args.skip = {x.strip() for x in args.skip_rows.split(",") if x.strip()}
+    if unknown := args.skip - {"dp-scaled", "ddim-scale"}:  # checked before minutes of search, not after
+        ap.error(f"--skip-rows: unknown row kinds {sorted(unknown)}")
     args.cache = EvalCache(None if args.no_cache else Path(f"runs/eval_cache/{args.task}.jsonl"))
     raw = args.raw or f"checkpoints/{args.task}.safetensors"
     scaled = args.scaled or f"checkpoints/{args.task}_scale.safetensors"
@@ -159,22 +167,16 @@ def main() -> None:
     (out / "search.json").write_text(json.dumps(search_out, indent=2) + "\n")
 
     c, s = clip["chosen"], scale["chosen"]
-    rows = [
-        Row("DP (DDPM-100, 8 actions)", SamplerSpec("ddpm"), 8, raw),
-        Row("DP (DDPM-100, 8 actions), scaled policy", SamplerSpec("ddpm"), 8, scaled),
-        Row(f"DDIM-{len(s)} cold, 1 action", SamplerSpec("ddim", len(s)), 1, raw),
+    rows = [Row("DP (DDPM-100, 8 actions)", SamplerSpec("ddpm"), 8, raw)]
+    if "dp-scaled" not in args.skip:
+        rows.append(Row("DP (DDPM-100, 8 actions), scaled policy", SamplerSpec("ddpm"), 8, scaled))
+    # DDIM with each RTI step count; scale's may be left out when it differs from clip's
+    ddim_lens = [len(s)] if len(c) == len(s) else ([] if "ddim-scale" in args.skip else [len(s)]) + [len(c)]
+    rows += [Row(f"DDIM-{n} cold, 1 action", SamplerSpec("ddim", n), 1, raw) for n in ddim_lens]
+    rows += [
         Row(f"RTI-clip {c}", SamplerSpec("rti", rti_steps=tuple(c), clip_factor=CLIP_FACTOR), 1, raw),
         Row(f"RTI-scale {s}", SamplerSpec("rti", rti_steps=tuple(s)), 1, scaled),
     ]
-    if len(c) != len(s):
-        rows.insert(3, Row(f"DDIM-{len(c)} cold, 1 action", SamplerSpec("ddim", len(c)), 1, raw))
-    skip = {x.strip() for x in args.skip_rows.split(",") if x.strip()}
-    if unknown := skip - {"dp-scaled", "ddim-scale"}:
-        ap.error(f"--skip-rows: unknown row kinds {sorted(unknown)}")
-    if "dp-scaled" in skip:
-        rows = [r for r in rows if not r.name.endswith("scaled policy")]
-    if "ddim-scale" in skip and len(c) != len(s):
-        rows = [r for r in rows if r.name != f"DDIM-{len(s)} cold, 1 action"]
     results = compare(raw, rows, args.episodes, args.seed_start, args.workers, args.latency_calls,
                       max_steps=args.max_steps)
     header = (

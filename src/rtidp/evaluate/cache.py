@@ -25,7 +25,7 @@ class EvalCache:
         self.path = Path(path) if path is not None else None
         self.entries: dict[str, dict[str, Any]] = {}
         if self.path is not None and self.path.is_file():
-            for n, line in enumerate(self.path.read_text().splitlines(), 1):
+            for line in self.path.read_text().splitlines():
                 if not line.strip():
                     continue
                 try:
@@ -42,6 +42,9 @@ class EvalCache:
         self.entries[key] = result
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            torn = self.path.is_file() and self.path.stat().st_size > 0 and not self.path.read_bytes().endswith(b"\n")
-            with self.path.open("a") as f:
-                f.write(("\n" if torn else "") + json.dumps({"key": key, "result": result}) + "\n")
+            with self.path.open("a+b") as f:  # appends always go to the end, whatever is read first
+                torn = False
+                if f.seek(0, 2) > 0:
+                    f.seek(-1, 2)
+                    torn = f.read(1) != b"\n"  # the last line was cut short
+                f.write((b"\n" if torn else b"") + json.dumps({"key": key, "result": result}).encode() + b"\n")
