@@ -88,3 +88,41 @@ def test_one_episode_lift_evaluation_end_to_end(tmp_path, one_thread):
     assert s["n_episodes"] == 1 and s["episodes"][0]["steps"] == 15 and s["max_steps"] == 15
     assert s["discrete_strategy"] == "clip" and s["nfe_per_prediction"] == 4
     assert s["success_rate"] in (0.0, 1.0)
+
+
+def test_can_failure_modes_script_runs_and_summarises(tmp_path, one_thread):
+    """The Can diagnostic rolls out a (random) policy, files every episode under one category and tables it."""
+    import argparse
+    import dataclasses
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    import torch
+
+    from rtidp.model.checkpoint import save_policy
+
+    spec = importlib.util.spec_from_file_location("fm", Path(__file__).parents[1] / "scripts" / "can_failure_modes.py")
+    fm = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fm)
+    assert fm.episode_category(True, True, 0.0, False) == "success"
+    assert fm.episode_category(False, False, 0.3, True) == "no-close"
+    assert fm.episode_category(False, True, 0.01, True) == "missed"
+    assert fm.episode_category(False, True, 0.1, True) == "in-bin"
+    assert fm.episode_category(False, True, 0.1, False) == "elsewhere"
+
+    cfg = lift_config(tmp_path / "unused.hdf5")
+    cfg = dataclasses.replace(cfg, task="can_lowdim", model=dataclasses.replace(cfg.model, obs_dim=23))
+    save_policy(tmp_path / "can" / "policy.safetensors",
+                tiny_policy(cfg, torch.randn(50, 23), torch.rand(50, 7) * 2 - 1))
+    args = argparse.Namespace(checkpoint=str(tmp_path / "can" / "policy.safetensors"), sampler="rti",
+                              num_inference_steps=3, rti_steps="1,0", guess="raw", clip_factor=10.0,
+                              n_action_steps=1, episodes=2, seed_start=5, max_steps=6, workers=1)
+    eps = fm.run(args, [5, 6])
+    assert [e["seed"] for e in eps] == [5, 6] and all(e["steps"] == 6 for e in eps)
+    assert all(e["category"] in fm.CATEGORIES and 0 <= e["gripper_flips"] <= 5 for e in eps)
+    folder = tmp_path / "runs"
+    folder.mkdir()
+    (folder / "a.json").write_text(json.dumps({"args": vars(args), "episodes": eps}))
+    table = fm.summarise(folder).splitlines()
+    assert len(table) == 3 and table[2].startswith("| can | rti[1,0]-raw,clip10 | 1 | 5..6 | 0.00 |")
