@@ -134,6 +134,7 @@ def main() -> None:
     ap.add_argument("--clip-k", type=int, help="skip RTI-clip's search and use [K..0] (cached evaluations still listed)")
     ap.add_argument("--scale-k", type=int, help="skip RTI-scale's search and use [K..0]")
     ap.add_argument("--skip-rows", default="", help="comma-separated row kinds to leave out: dp-scaled, ddim-scale")
+    ap.add_argument("--search-only", action="store_true", help="stop after the search (search.{json,md}); no comparison")
     ap.add_argument("--no-cache", action="store_true", help="re-run search evaluations recorded in runs/eval_cache/<task>.jsonl")
     args = ap.parse_args()
     args.skip = {x.strip() for x in args.skip_rows.split(",") if x.strip()}
@@ -165,6 +166,10 @@ def main() -> None:
                   "tolerance": args.tolerance, "dp": dp_tune, "target": target, "searches": [clip, scale],
                   "candidate_ks": args.ks}
     (out / "search.json").write_text(json.dumps(search_out, indent=2) + "\n")
+    if args.search_only:
+        (out / "search.md").write_text(search_markdown(search_out))
+        print(f"wrote {out}/search.json, search.md ({time.perf_counter() - t0:.0f} s)")
+        return
 
     c, s = clip["chosen"], scale["chosen"]
     rows = [Row("DP (DDPM-100, 8 actions)", SamplerSpec("ddpm"), 8, raw)]
