@@ -18,12 +18,12 @@ import json
 import multiprocessing as mp
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
-from rtidp.envs.registry import make_env
-from rtidp.evaluate.history import ObsHistory
+from rtidp.evaluate.rollout import EvalConfig, run_group
 from rtidp.model.checkpoint import load_policy
 from rtidp.sampling.factory import SamplerSpec, make_sampler
 
@@ -56,6 +56,29 @@ def episode_category(success: bool, closed: bool, lift: float, in_bin: bool) -> 
     return "in-bin" if in_bin else "elsewhere"
 
 
+class CanTrace:
+    """An EpisodeObserver recording, per episode, the executed gripper commands, the can's lift and where it ends."""
+
+    def __init__(self, n: int) -> None:
+        self.last = [np.zeros(0)] * n
+        self.z0, self.lift, self.close_dist = np.zeros(n), np.zeros(n), np.full(n, np.nan)
+        self.grip: list[list[float]] = [[] for _ in range(n)]
+        self.in_bin = [False] * n
+
+    def start(self, i: int, obs: np.ndarray) -> None:
+        self.last[i], self.z0[i] = obs, obs[CAN_Z]
+
+    def step(self, i: int, action: np.ndarray, obs: np.ndarray) -> None:
+        if np.isnan(self.close_dist[i]) and action[-1] > 0:
+            self.close_dist[i] = np.linalg.norm(self.last[i][CAN_TO_EEF])
+        self.grip[i].append(float(action[-1]))
+        self.lift[i] = max(self.lift[i], obs[CAN_Z] - self.z0[i])
+        self.last[i] = obs
+
+    def finish(self, i: int, env: Any) -> None:
+        self.in_bin[i] = not env.sim_env.not_in_bin(self.last[i][:3], env.sim_env.object_id)
+
+
 def run(args: argparse.Namespace, seeds: list[int]) -> list[dict]:
     """Roll out one episode per seed side by side (one batched policy call per decision) and describe each."""
     torch.set_num_threads(1)
@@ -63,48 +86,19 @@ def run(args: argparse.Namespace, seeds: list[int]) -> list[dict]:
     spec = SamplerSpec(args.sampler, args.num_inference_steps, tuple(int(k) for k in args.rti_steps.split(",")),
                        guess=args.guess, clip_factor=args.clip_factor)
     sampler = make_sampler(spec, policy.cfg.noise, tuple(policy.cfg.discrete.dims))
-    n, na = len(seeds), args.n_action_steps
-    envs = [make_env(policy.cfg.task, max_episode_steps=args.max_steps) for _ in seeds]
-    hist = ObsHistory(n, policy.n_obs_steps, policy.cfg.model.obs_dim)
-    z0 = np.zeros(n)
-    for i, (env, s) in enumerate(zip(envs, seeds)):
-        obs, _ = env.reset(seed=s)
-        hist.reset(i, obs)
-        z0[i] = obs[CAN_Z]
-    grip: list[list[float]] = [[] for _ in seeds]
-    lift, close_dist = np.zeros(n), np.full(n, np.nan)
-    success, done, steps = np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, int)
-    reset = torch.ones(n, dtype=torch.bool)
-    gen = torch.Generator().manual_seed(seeds[0])
-    while not done.all():
-        obs_t = torch.from_numpy(hist.get())
-        action = policy.predict_action(obs_t, sampler, na, generator=gen, reset=reset)["action"].numpy()
-        reset[:] = False
-        sampler.notify_executed(na)
-        for i, env in enumerate(envs):
-            for k in range(na):
-                if done[i]:
-                    break
-                if np.isnan(close_dist[i]) and action[i, k, -1] > 0:
-                    close_dist[i] = np.linalg.norm(hist.buf[i, -1, CAN_TO_EEF])
-                grip[i].append(float(action[i, k, -1]))
-                obs, reward, term, trunc, _ = env.step(action[i, k])
-                hist.push(i, obs)
-                lift[i] = max(lift[i], obs[CAN_Z] - z0[i])
-                steps[i] += 1
-                success[i] |= reward >= 1.0
-                done[i] = term or trunc
-    in_bin = [not env.sim_env.not_in_bin(hist.buf[i, -1, :3], env.sim_env.object_id) for i, env in enumerate(envs)]
-    for env in envs:
-        env.close()
+    cfg = EvalConfig(checkpoint=args.checkpoint, sampler=spec, n_episodes=len(seeds), seed_start=seeds[0],
+                     max_steps=args.max_steps, n_action_steps=args.n_action_steps)
+    trace = CanTrace(len(seeds))
+    res = run_group(policy, sampler, seeds, cfg, warm=True, observer=trace)
     out = []
-    for i, s in enumerate(seeds):
-        g = np.sign(np.asarray(grip[i]))
+    for i, e in enumerate(res.episodes):
+        g = np.sign(np.asarray(trace.grip[i]))
         closed = bool((g > 0).any())
-        out.append({"seed": s, "success": bool(success[i]), "steps": int(steps[i]), "closed": closed,
-                    "lift_m": round(float(lift[i]), 4), "gripper_flips": int((np.diff(g) != 0).sum()),
-                    "first_close_dist_m": None if np.isnan(close_dist[i]) else round(float(close_dist[i]), 4),
-                    "category": episode_category(bool(success[i]), closed, float(lift[i]), in_bin[i])})
+        d = trace.close_dist[i]
+        out.append({"seed": e.seed, "success": e.success, "steps": e.steps, "closed": closed,
+                    "lift_m": round(float(trace.lift[i]), 4), "gripper_flips": int((np.diff(g) != 0).sum()),
+                    "first_close_dist_m": None if np.isnan(d) else round(float(d), 4),
+                    "category": episode_category(e.success, closed, float(trace.lift[i]), trace.in_bin[i])})
     return out
 
 

@@ -166,8 +166,8 @@ def main() -> None:
                   "tolerance": args.tolerance, "dp": dp_tune, "target": target, "searches": [clip, scale],
                   "candidate_ks": args.ks}
     (out / "search.json").write_text(json.dumps(search_out, indent=2) + "\n")
+    (out / "search.md").write_text(search_markdown(search_out))
     if args.search_only:
-        (out / "search.md").write_text(search_markdown(search_out))
         print(f"wrote {out}/search.json, search.md ({time.perf_counter() - t0:.0f} s)")
         return
 
@@ -193,7 +193,6 @@ def main() -> None:
         f"results/robomimic_{args.task}/demos.json\n"
     )
     write_outputs(results, out, header)
-    (out / "search.md").write_text(search_markdown(search_out))
     print(format_markdown(results))
     print(f"wrote {out}/compare.md, search.md ({time.perf_counter() - t0:.0f} s)")
 

@@ -13,7 +13,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -74,7 +74,16 @@ class ChunkResult:
     batch: int
 
 
-def run_group(policy: DiffusionPolicy, sampler: Any, seeds: list[int], cfg: EvalConfig, warm: bool) -> ChunkResult:
+class EpisodeObserver(Protocol):
+    """Watches the episodes of run_group, for diagnostics beyond score and length (e.g. scripts/can_failure_modes.py)."""
+
+    def start(self, i: int, obs: np.ndarray) -> None: ...  # episode i's first observation
+    def step(self, i: int, action: np.ndarray, obs: np.ndarray) -> None: ...  # one executed action, the obs after it
+    def finish(self, i: int, env: Any) -> None: ...  # episode i is over; its env is still open
+
+
+def run_group(policy: DiffusionPolicy, sampler: Any, seeds: list[int], cfg: EvalConfig, warm: bool,
+              observer: EpisodeObserver | None = None) -> ChunkResult:
     """Roll out one episode per seed side by side, one policy call for all of them per decision."""
     n = len(seeds)
     envs = [make_env(policy.cfg.task, start=cfg.start, max_episode_steps=cfg.max_steps) for _ in seeds]
@@ -82,6 +91,8 @@ def run_group(policy: DiffusionPolicy, sampler: Any, seeds: list[int], cfg: Eval
     for i, (env, seed) in enumerate(zip(envs, seeds)):
         obs, _ = env.reset(seed=seed)
         hist.reset(i, obs)
+        if observer is not None:
+            observer.start(i, obs)
     video_idx = {i for i, s in enumerate(seeds) if cfg.video_dir and s - cfg.seed_start < cfg.video_episodes}
     frames: dict[int, list[np.ndarray]] = {i: [envs[i].render()] for i in video_idx}
     scores, steps = np.zeros(n), np.zeros(n, dtype=int)
@@ -108,6 +119,8 @@ def run_group(policy: DiffusionPolicy, sampler: Any, seeds: list[int], cfg: Eval
                     break
                 obs, reward, terminated, truncated, _ = env.step(action[i, k])
                 hist.push(i, obs)
+                if observer is not None:
+                    observer.step(i, action[i, k], obs)
                 scores[i] = max(scores[i], float(reward))
                 steps[i] += 1
                 if i in video_idx:
@@ -115,7 +128,9 @@ def run_group(policy: DiffusionPolicy, sampler: Any, seeds: list[int], cfg: Eval
                 done[i] = terminated or truncated or steps[i] >= cfg.max_steps
     for i in video_idx:
         write_video(Path(cfg.video_dir) / f"episode_{seeds[i]}.gif", frames[i])  # type: ignore[arg-type]
-    for env in envs:
+    for i, env in enumerate(envs):
+        if observer is not None:
+            observer.finish(i, env)
         env.close()
     episodes = [EpisodeResult(s, float(scores[i]), bool(scores[i] >= 1.0), int(steps[i])) for i, s in enumerate(seeds)]
     return ChunkResult(episodes, latencies, nfes, n)
