@@ -25,7 +25,8 @@ import torch
 
 from rtidp.evaluate.rollout import EvalConfig, run_group
 from rtidp.model.checkpoint import load_policy
-from rtidp.sampling.factory import SamplerSpec, make_sampler
+from rtidp.control import RTIController
+from rtidp.sampling.factory import SamplerSpec
 
 LIFT_M = 0.02
 CAN_Z, CAN_TO_EEF = 2, slice(7, 10)  # indices in the can_lowdim observation (Can_pos first, then Can_quat, ...)
@@ -85,11 +86,11 @@ def run(args: argparse.Namespace, seeds: list[int]) -> list[dict]:
     policy = load_policy(args.checkpoint)
     spec = SamplerSpec(args.sampler, args.num_inference_steps, tuple(int(k) for k in args.rti_steps.split(",")),
                        guess=args.guess, clip_factor=args.clip_factor)
-    sampler = make_sampler(spec, policy.cfg.noise, tuple(policy.cfg.discrete.dims))
+    controller = RTIController.from_policy(policy, spec, args.n_action_steps)
     cfg = EvalConfig(checkpoint=args.checkpoint, sampler=spec, n_episodes=len(seeds), seed_start=seeds[0],
                      max_steps=args.max_steps, n_action_steps=args.n_action_steps)
     trace = CanTrace(len(seeds))
-    res = run_group(policy, sampler, seeds, cfg, warm=True, observer=trace)
+    res = run_group(policy, controller, seeds, cfg, warm=True, observer=trace)
     out = []
     for i, e in enumerate(res.episodes):
         g = np.sign(np.asarray(trace.grip[i]))

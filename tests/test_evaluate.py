@@ -6,7 +6,6 @@ import torch
 
 from conftest import tiny_policy
 from rtidp.cli import main
-from rtidp.evaluate.history import ObsHistory
 from rtidp.evaluate.rollout import EvalConfig, evaluate
 from rtidp.model.checkpoint import save_policy
 from rtidp.sampling.factory import SamplerSpec
@@ -16,16 +15,6 @@ def _policy_file(tmp_path):
     path = tmp_path / "tiny.safetensors"
     save_policy(path, tiny_policy())
     return path
-
-
-def test_obs_history_pads_with_first_obs_then_shifts():
-    h = ObsHistory(2, 2, 3)
-    h.reset(0, np.ones(3))
-    h.reset(1, np.zeros(3))
-    np.testing.assert_array_equal(h.get()[0], np.ones((2, 3)))
-    h.push(0, np.full(3, 5.0))
-    np.testing.assert_array_equal(h.get()[0], [[1, 1, 1], [5, 5, 5]])
-    np.testing.assert_array_equal(h.get()[1], np.zeros((2, 3)))
 
 
 def test_two_episode_evaluation_end_to_end(tmp_path):

@@ -1,7 +1,7 @@
 import torch
 
 from rtidp.config import ModelConfig, NoiseConfig
-from rtidp.model.noise import ddpm_scheduler
+from rtidp.sampling.noise import ddpm_scheduler
 from rtidp.model.unet1d import ConditionalUnet1D
 
 

@@ -6,7 +6,7 @@ from rtidp.config import NoiseConfig
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.sampling.discrete import clip_guess, scale_dims, snap, unscale_dims
 from rtidp.sampling.full import FullSampler
-from rtidp.sampling.rti import RTISampler, parse_steps, shift_chunk, steps_from
+from rtidp.sampling.rti import WarmStart, parse_steps, shift_chunk, steps_from
 
 
 @pytest.fixture(scope="module")
@@ -25,15 +25,10 @@ def test_full_list_from_noise_reproduces_standard_sampling(policy):
     x = torch.randn(2, 16, 2, generator=torch.Generator().manual_seed(5))
     ref = FullSampler(noise).denoise(policy.eps, x.clone(), cond, FullSampler(noise).scheduler.timesteps,
                                      torch.Generator().manual_seed(9))
-    rti = RTISampler(noise, steps=list(range(99, -1, -1)), guess="raw")
-    rti.prev = x.clone()
-    rti.notify_executed(0)
-    out = rti.sample(policy.eps, cond, (2, 16, 2), torch.Generator().manual_seed(9), reset=torch.zeros(2, dtype=torch.bool))
+    warm = WarmStart(noise, steps=list(range(99, -1, -1)), guess="raw")
+    out = warm(policy.eps, x.clone(), 0, cond, torch.Generator().manual_seed(9))
     assert torch.equal(out, ref)
-    assert rti.nfe_last == 100
-    # and the first prediction of an episode is exactly the cold DDPM-100 sample
-    cold = FullSampler(noise).sample(policy.eps, cond, (2, 16, 2), torch.Generator().manual_seed(3))
-    assert torch.equal(RTISampler(noise).sample(policy.eps, cond, (2, 16, 2), torch.Generator().manual_seed(3)), cold)
+    assert warm.nfe == 100
 
 
 def test_shift_by_one_and_by_n():
@@ -44,53 +39,23 @@ def test_shift_by_one_and_by_n():
     assert torch.equal(shift_chunk(c, 0), c)
 
 
-def test_guess_uses_executed_count(policy):
-    rti = RTISampler(NoiseConfig(), steps=[0])
-    prev = torch.arange(16.0).reshape(1, 16, 1).repeat(1, 1, 2)
-    rti.prev = prev
-    rti.notify_executed(4)
-    g = rti.initial_guess(prev, None)
+def test_guess_uses_executed_count():
+    warm = WarmStart(NoiseConfig(), steps=[0])
+    prev = torch.arange(16.0).reshape(1, 16, 1).repeat(2, 1, 2)
+    g = warm.guess(prev, 4)
     assert g[0, :, 0].tolist() == list(range(4, 16)) + [15] * 4
+    per_env = warm.guess(prev, torch.tensor([1, 3]))  # one count per environment
+    assert per_env[0, :, 0].tolist() == list(range(1, 16)) + [15]
+    assert per_env[1, :, 1].tolist() == list(range(3, 16)) + [15] * 3
+    with pytest.raises(ValueError, match="negative"):
+        shift_chunk(prev, -5)
 
 
-def test_per_environment_reset(policy):
-    noise = NoiseConfig()
-    cond = _cond(policy, 3)
-    shape = (3, 16, 2)
-    rti = RTISampler(noise, steps=[2, 1, 0])
-    first = rti.sample(policy.eps, cond, shape, torch.Generator().manual_seed(0))
-    assert rti.nfe_last == 100
-
-    def second(prev):
-        r = RTISampler(noise, steps=[2, 1, 0])
-        r.prev = prev.clone()
-        out = r.sample(policy.eps, cond, shape, torch.Generator().manual_seed(1), reset=torch.tensor([False, True, False]))
-        return out, r.nfe_last
-
-    out, nfe = second(first)
-    assert nfe == pytest.approx((100 + 2 * 3) / 3)
-    garbage = first.clone()
-    garbage[1] = 1e3  # the reset environment's old chunk must not matter
-    assert torch.equal(second(garbage)[0], out)
-    other = first.clone()
-    other[0] += 0.5  # one environment's chunk never leaks into another's
-    o2 = second(other)[0]
-    assert torch.equal(o2[2], out[2]) and not torch.equal(o2[0], out[0])
-    # the reset environment got a full denoise: not a function of its previous chunk, and different from warm rows
-    warm_only = RTISampler(noise, steps=[2, 1, 0])
-    warm_only.prev = first.clone()
-    w = warm_only.sample(policy.eps, cond, shape, torch.Generator().manual_seed(1), reset=torch.zeros(3, dtype=torch.bool))
-    assert warm_only.nfe_last == 3
-    assert (w[1] - out[1]).abs().max() > 1e-3
-
-
-def test_renoise_guess_follows_forward_process(policy):
-    noise = NoiseConfig()
-    rti = RTISampler(noise, steps=[10, 5, 0], guess="renoise")
+def test_renoise_guess_follows_forward_process():
+    warm = WarmStart(NoiseConfig(), steps=[10, 5, 0], guess="renoise")
     prev = torch.full((4000, 16, 2), 0.5)
-    rti.notify_executed(1)
-    g = rti.initial_guess(prev, torch.Generator().manual_seed(0))
-    ab = rti.scheduler.alphas_cumprod[10]
+    g = warm.guess(prev, 1, torch.Generator().manual_seed(0))
+    ab = warm.scheduler.alphas_cumprod[10]
     assert g.mean().item() == pytest.approx(0.5 * ab.sqrt().item(), abs=2e-3)
     assert g.std().item() == pytest.approx((1 - ab).sqrt().item(), rel=2e-2)
 
@@ -102,8 +67,11 @@ def test_step_lists_validated():
         with pytest.raises(ValueError):
             parse_steps(bad, 100)
     with pytest.raises(ValueError, match="stride"):
-        RTISampler(NoiseConfig(), steps=[3, 1, 0], step_kind="ddim")
-    RTISampler(NoiseConfig(), steps=[4, 2, 0], step_kind="ddim")
+        WarmStart(NoiseConfig(), steps=[3, 1, 0], step_kind="ddim")
+    WarmStart(NoiseConfig(), steps=[4, 2, 0], step_kind="ddim")
+    for bad in ([2.7, 1, 0], ["2", 1, 0], [True, 0]):
+        with pytest.raises(ValueError, match="integers"):
+            parse_steps(bad, 100)
 
 
 def test_clip_scale_and_snap():
@@ -138,7 +106,7 @@ def test_scale_strategy_in_policy_round_trip():
 
 
 def test_cached_ddpm_step_is_bit_identical_to_diffusers():
-    from rtidp.model.noise import ddpm_scheduler
+    from rtidp.sampling.noise import ddpm_scheduler
     from rtidp.sampling.ddpm_step import DDPMStep
 
     torch.manual_seed(0)

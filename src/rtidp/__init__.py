@@ -1,3 +1,26 @@
-"""rtidp: Real-Time Iteration for Diffusion Policy."""
+"""rtidp: Real-Time Iteration for Diffusion Policy.
+
+`from rtidp import RTIController, load_policy` are the entry points; they are imported on first use, so
+`import rtidp` (and the CLI's --help) stays light.
+"""
+
+from __future__ import annotations
+
+from typing import Any
 
 __version__ = "0.1.0"
+__all__ = ["RTIController", "SamplerSpec", "load_policy"]
+
+_LAZY = {
+    "RTIController": "rtidp.control.controller",
+    "SamplerSpec": "rtidp.sampling.factory",
+    "load_policy": "rtidp.model.checkpoint",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'rtidp' has no attribute {name!r}")

@@ -35,6 +35,8 @@ class DataConfig:
     val_ratio: float = 0.02
     split_seed: int = 42
     max_train_episodes: int | None = None
+    action_start: int | None = None  # first executed action in a chunk; None: n_obs_steps - 1 (DP, LeRobot)
+    obs_index: tuple[int, ...] = ()  # environment obs columns in the network's order; (): as they come
 
     def resolved_path(self) -> Path:
         """The dataset path; a relative one is taken from the working directory, else from the repository root."""
@@ -67,6 +69,7 @@ class NoiseConfig:
     beta_schedule: str = "squaredcos_cap_v2"
     variance_type: str = "fixed_small"
     clip_sample: bool = True
+    clip_sample_range: float = 1.0
     prediction_type: str = "epsilon"
 
 

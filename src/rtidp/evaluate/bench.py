@@ -13,10 +13,11 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
+from rtidp.control.controller import RTIController
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.model.runtime import make_eps, sample_shape
 from rtidp.sampling.base import EpsFn
-from rtidp.sampling.factory import SamplerSpec, make_sampler
+from rtidp.sampling.factory import SamplerSpec
 
 COLUMNS = ("sampler", "batch", "backend", "nfe", "pred_ms_median", "pred_ms_p90", "forward_ms_median",
            "forward_ms_p90", "overhead", "speedup_vs_first_spec")
@@ -54,23 +55,17 @@ def _forward_ms(policy: DiffusionPolicy, eps: EpsFn, obs: torch.Tensor, n_calls:
 def _predict_ms(
     policy: DiffusionPolicy, spec: SamplerSpec, eps: EpsFn, obs: torch.Tensor, n_calls: int, warmup: int, seed: int
 ) -> tuple[list[float], list[float]]:
-    """Per-call milliseconds and NFE of steady-state predictions (RTI: warm starts only)."""
-    sampler = make_sampler(spec, policy.cfg.noise, policy.cfg.discrete.dims)
-    gen = torch.Generator().manual_seed(seed)
-    keep = torch.zeros(obs.shape[0], dtype=torch.bool)  # no environment restarts, so RTI stays warm
+    """Per-call milliseconds and NFE of steady-state predictions through the controller (RTI: warm starts only).
 
-    def predict() -> None:
-        policy.predict_action(obs, sampler, generator=gen, reset=keep, eps=eps)
-
-    predict()  # RTI's full denoise
+    Each call hands the controller the newest observation of `obs` and gets one action back, predicting every
+    time (one action per prediction), so RTI's warm start continues the chunk after one executed action.
+    """
+    ctl = RTIController.from_policy(policy, spec, n_action_steps=1, eps=eps,
+                                    generator=torch.Generator().manual_seed(seed))
+    newest = obs[:, -1]
+    ctl.select_action(newest)  # RTI's full denoise, untimed
     nfe: list[float] = []
-
-    def after() -> None:
-        nfe.append(sampler.nfe_last)
-        sampler.notify_executed(1)
-
-    sampler.notify_executed(1)
-    ms = _timed(predict, n_calls, warmup, after)
+    ms = _timed(lambda: ctl.select_action(newest), n_calls, warmup, lambda: nfe.append(ctl.last_nfe))
     nfe = nfe[warmup:]
     if spec.kind == "rti" and any(n != len(spec.rti_steps) for n in nfe):
         raise RuntimeError(f"{spec.label}: a timed call was not a warm start (NFE {sorted(set(nfe))})")

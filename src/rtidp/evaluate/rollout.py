@@ -19,11 +19,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from rtidp.control.controller import RTIController
 from rtidp.envs.registry import default_max_steps, make_env
-from rtidp.evaluate.history import ObsHistory
 from rtidp.model.checkpoint import load_policy
 from rtidp.model.policy import DiffusionPolicy
-from rtidp.sampling.factory import SamplerSpec, make_sampler
+from rtidp.sampling.factory import SamplerSpec
 
 
 @dataclass
@@ -82,50 +82,49 @@ class EpisodeObserver(Protocol):
     def finish(self, i: int, env: Any) -> None: ...  # episode i is over; its env is still open
 
 
-def run_group(policy: DiffusionPolicy, sampler: Any, seeds: list[int], cfg: EvalConfig, warm: bool,
+def run_group(policy: DiffusionPolicy, controller: RTIController, seeds: list[int], cfg: EvalConfig, warm: bool,
               observer: EpisodeObserver | None = None) -> ChunkResult:
-    """Roll out one episode per seed side by side, one policy call for all of them per decision."""
+    """Roll out one episode per seed side by side, one controller call for all of them per env step.
+
+    warm: the latency warm-up is over (time every prediction); else the first `cfg.warmup_calls` are untimed.
+    """
     n = len(seeds)
     envs = [make_env(policy.cfg.task, start=cfg.start, max_episode_steps=cfg.max_steps) for _ in seeds]
-    hist = ObsHistory(n, policy.n_obs_steps, policy.cfg.model.obs_dim)
+    obs = np.zeros((n, policy.cfg.model.obs_dim), dtype=np.float32)
     for i, (env, seed) in enumerate(zip(envs, seeds)):
-        obs, _ = env.reset(seed=seed)
-        hist.reset(i, obs)
+        o, _ = env.reset(seed=seed)
+        obs[i] = o
         if observer is not None:
-            observer.start(i, obs)
+            observer.start(i, o)
+    controller.reset()
+    controller.generator = torch.Generator().manual_seed(seeds[0])
     video_idx = {i for i, s in enumerate(seeds) if cfg.video_dir and s - cfg.seed_start < cfg.video_episodes}
     frames: dict[int, list[np.ndarray]] = {i: [envs[i].render()] for i in video_idx}
     scores, steps = np.zeros(n), np.zeros(n, dtype=int)
     done = np.zeros(n, dtype=bool)
-    reset = torch.ones(n, dtype=torch.bool)
-    gen = torch.Generator().manual_seed(seeds[0])
     latencies, nfes = [], []
     calls = 0
     while not done.all():
-        obs_t = torch.from_numpy(hist.get())
         t0 = time.perf_counter()
-        out = policy.predict_action(obs_t, sampler, cfg.n_action_steps, generator=gen, reset=reset)
-        action = out["action"].numpy()
+        action = controller.select_action(torch.from_numpy(obs.copy())).numpy()
         dt = time.perf_counter() - t0
-        calls += 1
-        if warm or calls > cfg.warmup_calls:
-            latencies.append(dt)
-            nfes.append(sampler.nfe_last)
-        reset = torch.zeros(n, dtype=torch.bool)
-        sampler.notify_executed(cfg.n_action_steps)
+        if controller.last_predicted is not None and bool(controller.last_predicted.any()):
+            calls += 1
+            if warm or calls > cfg.warmup_calls:
+                latencies.append(dt)
+                nfes.append(controller.last_nfe)
         for i, env in enumerate(envs):
-            for k in range(cfg.n_action_steps):
-                if done[i]:
-                    break
-                obs, reward, terminated, truncated, _ = env.step(action[i, k])
-                hist.push(i, obs)
-                if observer is not None:
-                    observer.step(i, action[i, k], obs)
-                scores[i] = max(scores[i], float(reward))
-                steps[i] += 1
-                if i in video_idx:
-                    frames[i].append(envs[i].render())
-                done[i] = terminated or truncated or steps[i] >= cfg.max_steps
+            if done[i]:
+                continue
+            o, reward, terminated, truncated, _ = env.step(action[i])
+            obs[i] = o
+            if observer is not None:
+                observer.step(i, action[i], o)
+            scores[i] = max(scores[i], float(reward))
+            steps[i] += 1
+            if i in video_idx:
+                frames[i].append(envs[i].render())
+            done[i] = terminated or truncated or steps[i] >= cfg.max_steps
     for i in video_idx:
         write_video(Path(cfg.video_dir) / f"episode_{seeds[i]}.gif", frames[i])  # type: ignore[arg-type]
     for i, env in enumerate(envs):
@@ -150,13 +149,13 @@ _WORKER: dict[str, Any] = {}
 def _init_worker(cfg: EvalConfig) -> None:
     torch.set_num_threads(cfg.threads())
     policy = load_policy(cfg.checkpoint)
-    sampler = make_sampler(cfg.sampler, policy.cfg.noise, tuple(policy.cfg.discrete.dims))
-    _WORKER.update(cfg=cfg, policy=policy, sampler=sampler, calls=0)
+    controller = RTIController.from_policy(policy, cfg.sampler, cfg.n_action_steps)
+    _WORKER.update(cfg=cfg, policy=policy, controller=controller, calls=0)
 
 
 def _work(seeds: list[int]) -> ChunkResult:
     w = _WORKER
-    res = run_group(w["policy"], w["sampler"], seeds, w["cfg"], warm=w["calls"] > 0)
+    res = run_group(w["policy"], w["controller"], seeds, w["cfg"], warm=w["calls"] > 0)
     w["calls"] += 1
     return res
 

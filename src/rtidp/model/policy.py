@@ -11,9 +11,10 @@ from torch import nn
 
 from rtidp.config import PolicyConfig
 from rtidp.data.normalize import MinMaxNormalizer
-from rtidp.model.noise import ddpm_scheduler
 from rtidp.model.unet1d import ConditionalUnet1D
-from rtidp.sampling.base import EpsFn, Sampler
+from rtidp.sampling.base import EpsFn
+from rtidp.sampling.full import FullSampler
+from rtidp.sampling.noise import ddpm_scheduler
 from rtidp.sampling.discrete import scale_dims, snap, unscale_dims
 
 
@@ -36,6 +37,12 @@ class DiffusionPolicy(nn.Module):
     def n_obs_steps(self) -> int:
         return self.cfg.data.n_obs_steps
 
+    @property
+    def action_start(self) -> int:
+        """Index in a chunk of the first action to execute (To - 1; To under diffusion_policy's non-oa convention)."""
+        s = self.cfg.data.action_start
+        return self.n_obs_steps - 1 if s is None else s
+
     def set_normalizers(self, obs: torch.Tensor, action: torch.Tensor) -> None:
         self.obs_normalizer = MinMaxNormalizer.fit(obs)
         self.action_normalizer = MinMaxNormalizer.fit(action)
@@ -54,9 +61,16 @@ class DiffusionPolicy(nn.Module):
         return snap(self.action_normalizer.unnormalize(chunk), d.dims)
 
     def global_cond(self, obs: torch.Tensor) -> torch.Tensor:
-        """Flattened normalised observations of the first To steps: (B, To*obs_dim)."""
-        nobs = self.obs_normalizer.normalize(obs[:, : self.n_obs_steps])
+        """Flattened normalised observations of the newest To steps of a (B, >=To, O) history: (B, To*O)."""
+        obs = obs[:, obs.shape[1] - self.n_obs_steps :].to(self.obs_normalizer.scale.dtype)
+        if self.cfg.data.obs_index:
+            obs = obs[..., list(self.cfg.data.obs_index)]
+        nobs = self.obs_normalizer.normalize(obs)
         return nobs.reshape(obs.shape[0], -1)
+
+    def window_cond(self, window: torch.Tensor) -> torch.Tensor:
+        """Conditioning of a training window (B, T, O): its first To steps, as diffusion_policy trains."""
+        return self.global_cond(window[:, : self.n_obs_steps])
 
     def eps(self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
         return self.model(sample, timestep, global_cond)
@@ -64,7 +78,7 @@ class DiffusionPolicy(nn.Module):
     def compute_loss(self, obs: torch.Tensor, action: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Epsilon-prediction MSE on a batch of raw windows obs (B, T, O), action (B, T, A)."""
         naction = self.to_model_space(action)
-        cond = self.global_cond(obs)
+        cond = self.window_cond(obs)
         noise = torch.randn(naction.shape, generator=generator, dtype=naction.dtype)
         t = torch.randint(0, self.noise_scheduler.config.num_train_timesteps, (naction.shape[0],), generator=generator)
         noisy = self.noise_scheduler.add_noise(naction, noise, t)
@@ -74,15 +88,16 @@ class DiffusionPolicy(nn.Module):
     def predict_action(
         self,
         obs: torch.Tensor,
-        sampler: Sampler,
+        sampler: FullSampler | None = None,
         n_action_steps: int | None = None,
         generator: torch.Generator | None = None,
-        reset: torch.Tensor | None = None,
         eps: EpsFn | None = None,
     ) -> dict[str, torch.Tensor]:
-        """From raw obs history (B, To, O): the executable actions (B, Ta, A) and the whole chunk (B, T, A).
+        """One open-loop prediction from a raw obs history (B, >=To, O): the executable actions (B, Ta, A) and
+        the whole chunk (B, T, A), as diffusion_policy's predict_action. sampler None: DDPM over all steps.
 
         `eps` stands in for the policy's own network, e.g. a faster backend from rtidp.model.runtime.make_eps.
+        Closed-loop use (RTI's warm start, resets, history) goes through rtidp.control.RTIController.
         """
         if obs.ndim != 3 or obs.shape[1] < self.n_obs_steps or obs.shape[2] != self.cfg.model.obs_dim:
             raise ValueError(
@@ -90,10 +105,13 @@ class DiffusionPolicy(nn.Module):
             )
         if not torch.isfinite(obs).all():
             raise ValueError("obs contains NaN or inf")
-        cond = self.global_cond(obs.to(torch.float32))
+        cond = self.global_cond(obs)
         shape = (obs.shape[0], self.horizon, self.cfg.model.action_dim)
-        nchunk = sampler.sample(self.eps if eps is None else eps, cond, shape, generator=generator, reset=reset)
+        sampler = sampler or FullSampler(self.cfg.noise)
+        nchunk = sampler.sample(self.eps if eps is None else eps, cond, shape, generator=generator)
         chunk = self.from_model_space(nchunk)
-        start = self.n_obs_steps - 1
-        n = n_action_steps or self.cfg.data.n_action_steps
+        start = self.action_start
+        n = self.cfg.data.n_action_steps if n_action_steps is None else n_action_steps
+        if not 1 <= n <= self.horizon - start:
+            raise ValueError(f"n_action_steps must be in [1, {self.horizon - start}], got {n}")
         return {"action": chunk[:, start : start + n], "action_pred": chunk}

@@ -167,7 +167,8 @@ class ConditionalUnet1D(nn.Module):
         elif timestep.ndim == 0:
             timestep = timestep[None].to(sample.device)
         timestep = timestep.expand(sample.shape[0])
-        feature = torch.cat([self.diffusion_step_encoder(timestep), global_cond], dim=-1)
+        enc = self.diffusion_step_encoder  # the sinusoidal embedding is float32; the layers after it take the sample's dtype
+        feature = torch.cat([enc[1:](enc[0](timestep).to(sample.dtype)), global_cond], dim=-1)
         skips = []
         for resnet, resnet2, down in self.down_modules:
             x = resnet2(resnet(x, feature), feature)

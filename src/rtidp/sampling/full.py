@@ -5,35 +5,36 @@ from __future__ import annotations
 import torch
 from diffusers import DDPMScheduler
 
-from rtidp.config import NoiseConfig
-from rtidp.model.noise import ddim_scheduler, ddpm_scheduler
 from rtidp.sampling.base import EpsFn
 from rtidp.sampling.ddpm_step import DDPMStep
+from rtidp.sampling.noise import Schedule, ddim_scheduler, ddpm_scheduler, num_train_timesteps
+
+KINDS = ("ddpm", "ddim")
 
 
 class FullSampler:
-    """Denoise pure Gaussian noise over `num_inference_steps` steps of DDPM (default 100) or DDIM."""
+    """Denoise pure Gaussian noise over `num_inference_steps` steps of DDPM (default: all) or DDIM.
 
-    def __init__(self, noise: NoiseConfig, kind: str = "ddpm", num_inference_steps: int | None = None) -> None:
-        if kind not in ("ddpm", "ddim"):
+    schedule: a NoiseConfig or a diffusers scheduler object (only its betas and settings are used).
+    """
+
+    def __init__(self, schedule: Schedule, kind: str = "ddpm", num_inference_steps: int | None = None) -> None:
+        if kind not in KINDS:
             raise ValueError(f"unknown sampler kind {kind!r}; expected 'ddpm' or 'ddim'")
+        n_train = num_train_timesteps(schedule)
+        k = n_train if num_inference_steps is None else num_inference_steps
+        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= n_train:
+            raise ValueError(f"num_inference_steps must be an integer in [1, {n_train}], got {num_inference_steps!r}")
         self.kind = kind
-        self.scheduler = ddpm_scheduler(noise) if kind == "ddpm" else ddim_scheduler(noise)
-        k = num_inference_steps or noise.num_train_timesteps
-        if not 1 <= k <= noise.num_train_timesteps:
-            raise ValueError(f"num_inference_steps must be in [1, {noise.num_train_timesteps}], got {k}")
+        self.scheduler = ddpm_scheduler(schedule) if kind == "ddpm" else ddim_scheduler(schedule)
         self.scheduler.set_timesteps(k)
         self.step = step_fn(self.scheduler)
         self.num_inference_steps = k
         self.name = f"{kind}-{k}"
-        self._nfe = 0.0
 
     @property
-    def nfe_last(self) -> float:
-        return self._nfe
-
-    def notify_executed(self, n_actions: int) -> None:
-        pass
+    def nfe(self) -> int:
+        return self.num_inference_steps
 
     @torch.no_grad()
     def sample(
@@ -42,8 +43,8 @@ class FullSampler:
         global_cond: torch.Tensor,
         shape: tuple[int, int, int],
         generator: torch.Generator | None = None,
-        reset: torch.Tensor | None = None,
     ) -> torch.Tensor:
+        """A (B, T, A) chunk denoised from fresh noise drawn with `generator`."""
         x = torch.randn(shape, generator=generator, dtype=global_cond.dtype, device=global_cond.device)
         return self.denoise(eps, x, global_cond, self.scheduler.timesteps, generator)
 
@@ -58,7 +59,6 @@ class FullSampler:
         """Run the scheduler's reverse step over `timesteps` starting from sample `x`."""
         for t in timesteps:
             x = self.step(eps(x, t, global_cond), t, x, generator)
-        self._nfe = float(len(timesteps))
         return x
 
 

@@ -77,7 +77,7 @@ def estimate_lipschitz(
     """
     policy.eval()
     scheduler = FullSampler(policy.cfg.noise).scheduler
-    cond = policy.global_cond(obs)
+    cond = policy.window_cond(obs)
     a0 = policy.action_normalizer.normalize(action)
     eps_max, eps_mean, map_max, map_mean = [], [], [], []
     for k in timesteps:

@@ -45,9 +45,8 @@ import torch
 
 from rtidp.data.dataset import WindowDataset
 from rtidp.model.policy import DiffusionPolicy
-from rtidp.sampling.discrete import clip_guess
 from rtidp.sampling.full import FullSampler
-from rtidp.sampling.rti import parse_steps, shift_chunk
+from rtidp.sampling.rti import WarmStart, parse_steps
 from rtidp.theory.contraction import cumulative_factors, step_factors
 from rtidp.theory.lipschitz import estimate_lipschitz
 
@@ -208,16 +207,16 @@ def tune_k(
     policy.eval()
     sampler = FullSampler(policy.cfg.noise)
     full = sampler.scheduler.timesteps
-    cond_t, cond_next = policy.global_cond(obs_t), policy.global_cond(obs_next)
+    cond_t, cond_next = policy.window_cond(obs_t), policy.window_cond(obs_next)
     shape = (len(first), policy.horizon, policy.cfg.model.action_dim)
 
     def start_noise(run: int) -> torch.Tensor:
         return torch.randn(shape, generator=_generator((3 * seed + run) * (n_train + 1) + n_train))
 
     prev, _ = _denoise(sampler, policy, start_noise(0), cond_t, full, 3 * seed)
-    guess = shift_chunk(prev, 1)
-    if clip_factor and policy.cfg.discrete.dims:  # RTI-clip's guess, as the sampler builds it
-        guess = clip_guess(guess, policy.cfg.discrete.dims, clip_factor)
+    # the raw guess RTI builds after one executed action (RTI-clip's snap of discrete dims if asked)
+    rti_guess = WarmStart(policy.cfg.noise, (0,), discrete_dims=policy.cfg.discrete.dims, clip_factor=clip_factor or None)
+    guess = rti_guess.guess(prev, 1)
     target, states = _denoise(sampler, policy, start_noise(1), cond_next, full, 3 * seed + 1, record=ks)
     other, _ = _denoise(sampler, policy, start_noise(2), cond_next, full, 3 * seed + 2)
     floor = _rms(other, target)

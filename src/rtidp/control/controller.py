@@ -1,0 +1,270 @@
+"""One closed-loop controller for a batch of environments: observation window, action queue, RTI state.
+
+A caller feeds one observation per environment step and gets one action back; the controller decides
+when to predict (its queue of `n_action_steps` actions ran out, or the environment was reset), keeps
+the previous normalised chunk and how many of its actions ran, and warm-starts from them (RTI), or
+denoises from scratch every time when no warm-start steps are given (plain Diffusion Policy). The first
+prediction after a reset is always a full denoise. Nothing here creates a tensor on another device or
+dtype than the observations'.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, Callable, Sequence
+
+import numpy as np
+import torch
+from diffusers import DDIMScheduler
+
+from rtidp.control.history import ObsWindow
+from rtidp.sampling.base import EpsFn
+from rtidp.sampling.full import FullSampler
+from rtidp.sampling.noise import Schedule
+from rtidp.sampling.rti import WarmStart
+
+if TYPE_CHECKING:
+    from rtidp.model.policy import DiffusionPolicy
+    from rtidp.sampling.factory import SamplerSpec
+
+
+def _flatten(window: torch.Tensor) -> torch.Tensor:
+    return window.reshape(window.shape[0], -1)
+
+
+def _identity(chunk: torch.Tensor) -> torch.Tensor:
+    return chunk
+
+
+def _positive_int(name: str, v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+        raise ValueError(f"{name} must be a positive integer, got {v!r}")
+    return int(v)
+
+
+class RTIController:
+    """RTI-DP (or plain DP when `steps` is None) as `reset(mask)` + `select_action(obs)`.
+
+    eps: the epsilon network, eps(sample (B, T, A), timestep, global_cond) -> noise (B, T, A).
+    schedule: a NoiseConfig or the policy's own diffusers scheduler (DDPM or DDIM) object.
+    steps: RTI's warm-start timesteps, e.g. (2, 1, 0); None: every prediction is a full denoise.
+    n_action_steps: actions handed out per prediction (RTI: 1, fully closed loop; DP: 8).
+    obs_to_cond: observation window (B, To, O) -> global conditioning (B, C) (default: flattened).
+    chunk_to_action: normalised chunk (B, T, A) -> executable actions (default: as is).
+    action_start: index of the first executed action in a chunk (default To - 1, as DP and LeRobot).
+    first_kind / first_steps: the full denoise (default: DDPM over all train steps; DDIM with the
+    scheduler's own step count if `schedule` is a DDIMScheduler).
+    guess, step_kind, discrete_dims, clip_factor: see rtidp.sampling.rti.WarmStart.
+    generator: the random stream of every draw (None: torch's global one).
+    """
+
+    def __init__(
+        self,
+        eps: EpsFn,
+        schedule: Schedule,
+        n_obs_steps: int,
+        horizon: int,
+        action_dim: int,
+        steps: Sequence[int] | None = (2, 1, 0),
+        n_action_steps: int = 1,
+        obs_to_cond: Callable[[torch.Tensor], torch.Tensor] | None = None,
+        chunk_to_action: Callable[[torch.Tensor], torch.Tensor] | None = None,
+        *,
+        action_start: int | None = None,
+        first_kind: str | None = None,
+        first_steps: int | None = None,
+        guess: str = "raw",
+        step_kind: str = "ddpm",
+        discrete_dims: Sequence[int] = (),
+        clip_factor: float | None = None,
+        obs_dim: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        if isinstance(schedule, DDIMScheduler) and first_kind is None:
+            first_kind = "ddim"
+            first_steps = first_steps or schedule.num_inference_steps
+        first = FullSampler(schedule, first_kind or "ddpm", first_steps)
+        warm = None if steps is None else WarmStart(schedule, steps, guess, step_kind, discrete_dims, clip_factor)
+        self._setup(eps, first, warm, n_obs_steps, horizon, action_dim, n_action_steps, obs_to_cond,
+                    chunk_to_action, action_start, obs_dim, generator)
+
+    def _setup(self, eps: EpsFn, first: FullSampler, warm: WarmStart | None, n_obs_steps: int, horizon: int,
+               action_dim: int, n_action_steps: int, obs_to_cond: Callable | None, chunk_to_action: Callable | None,
+               action_start: int | None, obs_dim: int | None, generator: torch.Generator | None) -> None:
+        self.eps = eps
+        self.first, self.warm = first, warm
+        self.n_obs_steps = _positive_int("n_obs_steps", n_obs_steps)
+        self.horizon = _positive_int("horizon", horizon)
+        self.action_dim = _positive_int("action_dim", action_dim)
+        self.n_action_steps = _positive_int("n_action_steps", n_action_steps)
+        self.action_start = self.n_obs_steps - 1 if action_start is None else int(action_start)
+        if not 0 <= self.action_start or self.action_start + self.n_action_steps > self.horizon:
+            raise ValueError(
+                f"n_action_steps {self.n_action_steps} from action_start {self.action_start} does not fit in the "
+                f"horizon {self.horizon} (at most {self.horizon - self.action_start})"
+            )
+        self.obs_dim = obs_dim
+        self.obs_to_cond = obs_to_cond or _flatten
+        self.chunk_to_action = chunk_to_action or _identity
+        self.generator = generator
+        self.window = ObsWindow(self.n_obs_steps)
+        self.reset()
+
+    @classmethod
+    def from_policy(
+        cls,
+        policy: "DiffusionPolicy",
+        spec: "SamplerSpec | None" = None,
+        n_action_steps: int | None = None,
+        eps: EpsFn | None = None,
+        generator: torch.Generator | None = None,
+    ) -> "RTIController":
+        """A controller for an rtidp policy (however it was loaded). spec None: RTI [2,1,0].
+
+        n_action_steps None: 1 for RTI, the policy's own (e.g. 8) for ddpm/ddim. eps: a faster stand-in for
+        the policy's network (rtidp.model.runtime.make_eps).
+        """
+        from rtidp.sampling.factory import SamplerSpec, make_first, make_warm
+
+        spec = spec or SamplerSpec("rti")
+        if n_action_steps is None:
+            n_action_steps = 1 if spec.kind == "rti" else policy.cfg.data.n_action_steps
+        ctl = cls.__new__(cls)
+        ctl._setup(
+            eps or policy.eps, make_first(spec, policy.cfg.noise), make_warm(spec, policy.cfg.noise, policy.cfg.discrete.dims),
+            policy.n_obs_steps, policy.horizon, policy.cfg.model.action_dim, n_action_steps, policy.global_cond,
+            policy.from_model_space, policy.action_start, policy.cfg.model.obs_dim, generator,
+        )
+        return ctl
+
+    # ----- state -----
+    def reset(self, mask: torch.Tensor | np.ndarray | Sequence[bool] | None = None) -> None:
+        """Start new episodes: all environments (mask None; the batch size may then change) or those where
+        `mask` (B,) is True. Their next observation fills the window and their next prediction is a full denoise."""
+        if mask is None or self.qpos is None:
+            if mask is not None:
+                self._mask(mask)  # validated even when nothing was predicted yet
+            self.window.reset()
+            self.prev: torch.Tensor | None = None  # (B, T, A) last normalised chunk
+            self.has_prev: torch.Tensor | None = None  # (B,) bool: prev holds this env's chunk
+            self.queue: torch.Tensor | None = None  # (B, n_action_steps, A) executable actions
+            self.qpos: torch.Tensor | None = None  # (B,) next queued action (n_action_steps: empty)
+            self.last_predicted: torch.Tensor | None = None  # (B,) bool: who predicted in the last call
+            self.last_chunk: torch.Tensor | None = None
+            self.last_nfe = 0.0  # network evaluations per predicting env in the last call
+            return
+        m = self._mask(mask)
+        self.window.reset(m)
+        self.qpos = torch.where(m, self.n_action_steps, self.qpos)
+        if self.has_prev is not None:
+            self.has_prev = self.has_prev & ~m
+
+    def _mask(self, mask: Any) -> torch.Tensor:
+        m = torch.as_tensor(np.asarray(mask) if not isinstance(mask, torch.Tensor) else mask)
+        n = self.window.n_envs
+        if m.dtype != torch.bool:
+            raise ValueError(f"reset mask must be boolean, got dtype {m.dtype}")
+        if m.ndim != 1 or (n is not None and m.shape[0] != n):
+            raise ValueError(f"reset mask must have shape ({n if n is not None else 'B'},), got {tuple(m.shape)}")
+        return m.to(self.window.buf.device) if self.window.buf is not None else m
+
+    # ----- acting -----
+    def _obs(self, obs: Any) -> tuple[torch.Tensor, bool]:
+        o = obs if isinstance(obs, torch.Tensor) else torch.as_tensor(np.asarray(obs))
+        single = o.ndim == 1
+        if single:
+            o = o[None]
+        if o.ndim != 2 or (self.obs_dim is not None and o.shape[1] != self.obs_dim):
+            want = f"(B, {self.obs_dim})" if self.obs_dim is not None else "(B, obs_dim)"
+            raise ValueError(f"obs must be the newest observation of each environment, shape {want}, got {tuple(o.shape)}")
+        if not o.is_floating_point():
+            o = o.to(torch.float32)
+        if not torch.isfinite(o).all():
+            bad = torch.nonzero(~torch.isfinite(o).all(dim=1)).flatten().tolist()
+            raise ValueError(f"obs contains NaN or inf (environments {bad})")
+        return o, single
+
+    def select_action(self, obs: Any) -> torch.Tensor:
+        """The next action (B, A) for the newest observation (B, O); predicts where an env's queue is empty."""
+        o, single = self._obs(obs)
+        window = self.window.push(o)
+        self._ensure_state(o)
+        need = self.qpos >= self.n_action_steps  # type: ignore[operator]
+        if bool(need.any()):
+            self._predict(window, need)
+        else:
+            self.last_predicted = need
+            self.last_nfe = 0.0
+        rows = torch.arange(o.shape[0], device=o.device)
+        action = self.queue[rows, self.qpos]  # type: ignore[index]
+        self.qpos = self.qpos + 1  # type: ignore[operator]
+        return action[0] if single else action
+
+    def select_chunk(self, obs: Any) -> torch.Tensor:
+        """Predict now for every environment and return its `n_action_steps` actions (B, n, A), all of which
+        the caller is taken to execute before the next call."""
+        o, single = self._obs(obs)
+        window = self.window.push(o)
+        self._ensure_state(o)
+        self._predict(window, torch.ones(o.shape[0], dtype=torch.bool, device=o.device))
+        self.qpos = torch.full_like(self.qpos, self.n_action_steps)  # type: ignore[arg-type]
+        return self.queue[0] if single else self.queue  # type: ignore[index]
+
+    def _ensure_state(self, o: torch.Tensor) -> None:
+        if self.qpos is None:
+            B = o.shape[0]
+            self.qpos = torch.full((B,), self.n_action_steps, dtype=torch.long, device=o.device)
+            self.has_prev = torch.zeros(B, dtype=torch.bool, device=o.device)
+
+    def _predict(self, window: torch.Tensor, need: torch.Tensor) -> None:
+        """Predict the chunks of the environments in `need`: warm starts first, then full denoises."""
+        everyone = bool(need.all())
+        idx = torch.nonzero(need).flatten()
+        win = window if everyone else window[idx]
+        cond = self.obs_to_cond(win)
+        n = win.shape[0]
+        shape = (n, self.horizon, self.action_dim)
+        warm = torch.zeros(n, dtype=torch.bool, device=need.device)
+        if self.warm is not None and self.prev is not None:
+            warm = self.has_prev if everyone else self.has_prev[idx]  # type: ignore[index]
+        executed = self.qpos if everyone else self.qpos[idx]  # type: ignore[index]
+        g = self.generator
+        if bool(warm.all()):
+            prev = self.prev if everyone else self.prev[idx]  # type: ignore[index]
+            out = self.warm(self.eps, prev, executed, cond, g)  # type: ignore[misc]
+        elif not bool(warm.any()):
+            out = self.first.sample(self.eps, cond, shape, g)
+        else:
+            out = torch.empty(shape, dtype=cond.dtype, device=cond.device)
+            w = torch.nonzero(warm).flatten()
+            f = torch.nonzero(~warm).flatten()
+            out[w] = self.warm(self.eps, self.prev[idx[w]], executed[w], cond[w], g)  # type: ignore[index, misc]
+            out[f] = self.first.sample(self.eps, cond[f], (len(f), *shape[1:]), g)
+        n_warm = int(warm.sum())
+        self.last_nfe = (n_warm * (self.warm.nfe if self.warm else 0) + (n - n_warm) * self.first.nfe) / n
+        chunk = self.chunk_to_action(out)
+        if not torch.isfinite(chunk).all():
+            raise FloatingPointError(
+                "the predicted actions contain NaN or inf: check the action normaliser (a zero scale?) and the network weights"
+            )
+        if self.warm is not None:
+            if self.prev is None:
+                self.prev = torch.zeros((need.shape[0], *out.shape[1:]), dtype=out.dtype, device=out.device)
+            if everyone:
+                self.prev = out
+                self.has_prev = torch.ones_like(need)
+            else:
+                self.prev[idx] = out
+                self.has_prev[idx] = True  # type: ignore[index]
+        acts = chunk[:, self.action_start : self.action_start + self.n_action_steps]
+        if self.queue is None or self.queue.shape[0] != need.shape[0]:
+            self.queue = torch.zeros((need.shape[0], *acts.shape[1:]), dtype=acts.dtype, device=acts.device)
+        if everyone:
+            self.queue = acts
+            self.qpos = torch.zeros_like(self.qpos)  # type: ignore[arg-type]
+        else:
+            self.queue = self.queue.clone()
+            self.queue[idx] = acts
+            self.qpos = self.qpos.clone()  # type: ignore[union-attr]
+            self.qpos[idx] = 0
+        self.last_chunk = chunk
+        self.last_predicted = need

@@ -1,0 +1,92 @@
+"""The DDPM/DDIM schedulers a noise schedule stands for (diffusers' implementations).
+
+A schedule is either our NoiseConfig or a diffusers scheduler object a user already holds (e.g. a
+diffusion_policy or LeRobot policy's `noise_scheduler`); both give the same betas to every sampler.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Union
+
+from diffusers import DDIMScheduler, DDPMScheduler
+from diffusers.schedulers.scheduling_utils import SchedulerMixin
+
+from rtidp.config import NoiseConfig
+
+Schedule = Union[NoiseConfig, SchedulerMixin]
+
+
+def _config(schedule: Schedule) -> dict[str, Any]:
+    if isinstance(schedule, NoiseConfig):
+        return {
+            "num_train_timesteps": schedule.num_train_timesteps,
+            "beta_start": schedule.beta_start,
+            "beta_end": schedule.beta_end,
+            "beta_schedule": schedule.beta_schedule,
+            "variance_type": schedule.variance_type,
+            "clip_sample": schedule.clip_sample,
+            "clip_sample_range": schedule.clip_sample_range,
+            "prediction_type": schedule.prediction_type,
+        }
+    if not isinstance(schedule, SchedulerMixin) or not hasattr(schedule, "config"):
+        raise TypeError(f"expected a NoiseConfig or a diffusers scheduler, got {type(schedule).__name__}")
+    return dict(schedule.config)
+
+
+def num_train_timesteps(schedule: Schedule) -> int:
+    return int(_config(schedule)["num_train_timesteps"])
+
+
+def noise_config(schedule: Schedule) -> NoiseConfig:
+    """The NoiseConfig of a diffusers scheduler (for storing it in an rtidp checkpoint)."""
+    if isinstance(schedule, NoiseConfig):
+        return schedule
+    c = _config(schedule)
+    if c.get("trained_betas") is not None:
+        raise ValueError("schedulers with explicit trained_betas are not supported; use a named beta_schedule")
+    if c.get("thresholding"):
+        raise ValueError("schedulers with dynamic thresholding are not supported")
+    return NoiseConfig(
+        num_train_timesteps=int(c["num_train_timesteps"]),
+        beta_start=float(c["beta_start"]),
+        beta_end=float(c["beta_end"]),
+        beta_schedule=str(c["beta_schedule"]),
+        variance_type=str(c.get("variance_type", "fixed_small")),
+        clip_sample=bool(c.get("clip_sample", True)),
+        clip_sample_range=float(c.get("clip_sample_range", 1.0)),
+        prediction_type=str(c.get("prediction_type", "epsilon")),
+    )
+
+
+def ddpm_scheduler(schedule: Schedule) -> DDPMScheduler:
+    """A fresh DDPMScheduler over the schedule's betas."""
+    c = noise_config(schedule)
+    return DDPMScheduler(
+        num_train_timesteps=c.num_train_timesteps,
+        beta_start=c.beta_start,
+        beta_end=c.beta_end,
+        beta_schedule=c.beta_schedule,
+        variance_type=c.variance_type,
+        clip_sample=c.clip_sample,
+        clip_sample_range=c.clip_sample_range,
+        prediction_type=c.prediction_type,
+    )
+
+
+def ddim_scheduler(schedule: Schedule) -> DDIMScheduler:
+    """DDIM over the same betas: a copy of a user's own DDIMScheduler, else 'leading' spacing and alpha_0 = 1
+    as Diffusion Policy's DDIM configs."""
+    if isinstance(schedule, DDIMScheduler):
+        return DDIMScheduler.from_config(schedule.config)
+    c = noise_config(schedule)
+    return DDIMScheduler(
+        num_train_timesteps=c.num_train_timesteps,
+        beta_start=c.beta_start,
+        beta_end=c.beta_end,
+        beta_schedule=c.beta_schedule,
+        clip_sample=c.clip_sample,
+        clip_sample_range=c.clip_sample_range,
+        prediction_type=c.prediction_type,
+        set_alpha_to_one=True,
+        steps_offset=0,
+    )
