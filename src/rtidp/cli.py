@@ -39,6 +39,34 @@ def checkpoint_arg(args: argparse.Namespace) -> Path:
     return Path(args.checkpoint) if args.checkpoint else bundled_checkpoint()
 
 
+def add_checkpoint_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", help="rtidp .safetensors, diffusion_policy .ckpt or LeRobot policy folder "
+                                        "(default: the bundled Push-T policy)")
+    p.add_argument("--trust-pickle", action="store_true",
+                   help="diffusion_policy .ckpt: also unpickle globals outside rtidp's allowlist (may run the file's code)")
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    from rtidp.interop import load_policy_any, policy_format
+    from rtidp.model.checkpoint import save_policy
+
+    src, out = Path(args.source), Path(args.out)
+    if not src.exists():
+        print(f"error: not found: {src}", file=sys.stderr)
+        return 2
+    if out.exists() and not args.overwrite:
+        print(f"error: {out} exists; pass --overwrite to replace it", file=sys.stderr)
+        return 2
+    policy = load_policy_any(src, args.trust_pickle)
+    info = dict(getattr(policy, "info", {}))
+    save_policy(out, policy, imported_from=str(src), source_format=policy_format(src), **{k: v for k, v in info.items() if k != "path"})
+    m = policy.cfg.model
+    print(f"imported {policy_format(src)} policy {src} -> {out}: task {policy.cfg.task}, obs {m.obs_dim} x {policy.n_obs_steps}, "
+          f"action {m.action_dim}, horizon {policy.horizon}, down_dims {list(m.down_dims)}, "
+          f"{sum(p.numel() for p in policy.model.parameters()) / 1e6:.2f} M parameters")
+    return 0
+
+
 def bundled_checkpoint() -> Path:
     from rtidp.config import REPO_ROOT
 
@@ -91,7 +119,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from rtidp.evaluate.rollout import EvalConfig, evaluate
     spec = sampler_spec(args)
     ckpt = checkpoint_arg(args)
-    if not ckpt.is_file():
+    if not ckpt.exists():
         print(f"error: checkpoint not found: {ckpt}", file=sys.stderr)
         return 2
     cfg = EvalConfig(
@@ -106,6 +134,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         start=args.start,
         video_dir=args.video,
         video_episodes=args.video_episodes,
+        trust_pickle=args.trust_pickle,
     )
     summary = evaluate(cfg)
     print(format_summary(summary))
@@ -140,12 +169,12 @@ def cmd_tune_k(args: argparse.Namespace) -> int:
     import torch
 
     from rtidp.data.dataset import build_dataset
-    from rtidp.model.checkpoint import load_policy
+    from rtidp.interop import load_policy_any
     from rtidp.theory.tune import format_table, save_steps, tune_k
 
     ckpt = checkpoint_arg(args)
     torch.set_num_threads(args.threads)
-    policy = load_policy(ckpt)
+    policy = load_policy_any(ckpt, getattr(args, 'trust_pickle', False))
     if args.dataset:
         policy.cfg.data.path = args.dataset
     result = tune_k(policy, build_dataset(policy.cfg), args.tolerance, candidates=range(0, args.max_k + 1),
@@ -164,7 +193,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from rtidp.theory.tune import load_steps
 
     ckpt = checkpoint_arg(args)
-    if not ckpt.is_file():
+    if not ckpt.exists():
         print(f"error: checkpoint not found: {ckpt}", file=sys.stderr)
         return 2
     auto = None
@@ -200,12 +229,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     from rtidp.evaluate.bench import bench, format_bench
     from rtidp.evaluate.compare import observation_sample
-    from rtidp.model.checkpoint import load_policy
+    from rtidp.interop import load_policy_any
     from rtidp.sampling.factory import SamplerSpec
 
     ckpt = checkpoint_arg(args)
     torch.set_num_threads(args.threads)
-    policy = load_policy(ckpt)
+    policy = load_policy_any(ckpt, getattr(args, 'trust_pickle', False))
     specs = [SamplerSpec("ddpm"), SamplerSpec("ddim", 3), SamplerSpec("rti", rti_steps=(2, 1, 0)),
              SamplerSpec("rti", rti_steps=(3, 1, 0))]
     obs = observation_sample(str(ckpt))
@@ -236,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("eval", help="evaluate a policy in the simulator")
-    e.add_argument("--checkpoint", help="policy or training checkpoint (default: the bundled Push-T policy)")
+    add_checkpoint_args(e)
     add_sampler_args(e)
     e.add_argument("--n-action-steps", type=int, help="actions executed per prediction (default 8; RTI 1)")
     e.add_argument("--episodes", type=int, default=50)
@@ -250,6 +279,13 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--video-episodes", type=int, default=2)
     e.set_defaults(func=cmd_eval)
 
+    i = sub.add_parser("import", help="convert a diffusion_policy .ckpt or a LeRobot policy folder into an rtidp checkpoint")
+    i.add_argument("source", help="diffusion_policy .ckpt file or LeRobot DiffusionPolicy folder")
+    i.add_argument("--out", required=True, help="output .safetensors file")
+    i.add_argument("--trust-pickle", action="store_true", help="unpickle globals outside rtidp's allowlist (may run code)")
+    i.add_argument("--overwrite", action="store_true")
+    i.set_defaults(func=cmd_import)
+
     d = sub.add_parser("demos", help="scripted-expert demonstrations in robosuite, written as robomimic hdf5")
     d.add_argument("task", choices=["lift_lowdim", "can_lowdim"])
     d.add_argument("--episodes", type=int, default=200, help="successful demonstrations to keep")
@@ -261,7 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_demos)
 
     k = sub.add_parser("tune-k", help="choose RTI's start step K' offline (contraction analysis + empirical error)")
-    k.add_argument("--checkpoint", help="policy checkpoint (default: the bundled Push-T policy)")
+    add_checkpoint_args(k)
     k.add_argument("--tolerance", type=float, default=1.0,
                    help="max score of the criterion (default 1: RTI no farther from A_0 than a fresh resample)")
     k.add_argument("--criterion", default="empirical", choices=["empirical", "deviation", "bound", "local"])
@@ -276,7 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     k.set_defaults(func=cmd_tune_k)
 
     c = sub.add_parser("compare", help="DP vs DDIM vs RTI on the same seeds: score, NFE, latency, speed-up")
-    c.add_argument("--checkpoint", help="policy checkpoint (default: the bundled Push-T policy)")
+    add_checkpoint_args(c)
     c.add_argument("--episodes", type=int, default=50)
     c.add_argument("--seed-start", type=int, default=100000)
     c.add_argument("--workers", type=int, default=2)
@@ -290,7 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=cmd_compare)
 
     b = sub.add_parser("bench", help="per-prediction latency of each sampler beside the bare network forward")
-    b.add_argument("--checkpoint", help="policy checkpoint (default: the bundled Push-T policy)")
+    add_checkpoint_args(b)
     b.add_argument("--batch", type=parse_int_list, default=(1, 10), help="batch sizes, e.g. 1,10")
     b.add_argument("--backend", type=lambda s: s.split(","), default=["eager"],
                    help="comma-separated: eager, jit, jit-opt, onnx (each checked against eager)")
@@ -311,7 +347,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (CheckpointError, DatasetError, ConfigError, StepsFileError, FileNotFoundError) as e:
+    except (CheckpointError, DatasetError, ConfigError, StepsFileError, FileNotFoundError, ValueError,
+            FloatingPointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 

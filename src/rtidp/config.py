@@ -57,6 +57,7 @@ class ModelConfig:
     n_groups: int = 8
     diffusion_step_embed_dim: int = 256
     cond_predict_scale: bool = True
+    obs_as_global_cond: bool = True  # False: diffusion_policy's obs-inpainting variant (obs denoised beside actions)
 
 
 @dataclass

@@ -46,6 +46,7 @@ class RTIController:
 
     eps: the epsilon network, eps(sample (B, T, A), timestep, global_cond) -> noise (B, T, A).
     schedule: a NoiseConfig or the policy's own diffusers scheduler (DDPM or DDIM) object.
+    action_dim: channels of the denoised sample (the action size; action + obs for inpainting policies).
     steps: RTI's warm-start timesteps, e.g. (2, 1, 0); None: every prediction is a full denoise.
     n_action_steps: actions handed out per prediction (RTI: 1, fully closed loop; DP: 8).
     obs_to_cond: observation window (B, To, O) -> global conditioning (B, C) (default: flattened).
@@ -131,7 +132,7 @@ class RTIController:
         ctl = cls.__new__(cls)
         ctl._setup(
             eps or policy.eps, make_first(spec, policy.cfg.noise), make_warm(spec, policy.cfg.noise, policy.cfg.discrete.dims),
-            policy.n_obs_steps, policy.horizon, policy.cfg.model.action_dim, n_action_steps, policy.global_cond,
+            policy.n_obs_steps, policy.horizon, policy.sample_dim, n_action_steps, policy.global_cond,
             policy.from_model_space, policy.action_start, policy.cfg.model.obs_dim, generator,
         )
         return ctl
@@ -203,13 +204,27 @@ class RTIController:
         """Predict now for every environment and return its `n_action_steps` actions (B, n, A), all of which
         the caller is taken to execute before the next call."""
         o, single = self._obs(obs)
-        window = self.window.push(o)
-        self._ensure_state(o)
-        self._predict(window, torch.ones(o.shape[0], dtype=torch.bool, device=o.device))
+        chunk = self.predict(self.window.push(o))
+        return chunk[0] if single else chunk
+
+    def predict(self, window: torch.Tensor) -> torch.Tensor:
+        """Predict now for every environment from a window (B, >=To, O) the caller keeps (as diffusion_policy's
+        MultiStepWrapper does); returns the `n_action_steps` actions (B, n, A), all taken to be executed."""
+        if not isinstance(window, torch.Tensor) or window.ndim != 3 or window.shape[1] < self.n_obs_steps:
+            shape = tuple(window.shape) if isinstance(window, torch.Tensor) else type(window).__name__
+            raise ValueError(f"window must be a (B, >={self.n_obs_steps}, obs_dim) tensor, got {shape}")
+        self._obs(window[:, -1])  # shape and finiteness of the newest step
+        if not torch.isfinite(window).all():
+            raise ValueError("observation window contains NaN or inf")
+        self._ensure_state(window[:, -1])
+        self._predict(window, torch.ones(window.shape[0], dtype=torch.bool, device=window.device))
         self.qpos = torch.full_like(self.qpos, self.n_action_steps)  # type: ignore[arg-type]
-        return self.queue[0] if single else self.queue  # type: ignore[index]
+        return self.queue  # type: ignore[return-value]
 
     def _ensure_state(self, o: torch.Tensor) -> None:
+        if self.qpos is not None and self.qpos.shape[0] != o.shape[0]:
+            raise ValueError(f"observation batch of {o.shape[0]} environments but the controller holds "
+                             f"{self.qpos.shape[0]}; call reset() without a mask to start a new batch")
         if self.qpos is None:
             B = o.shape[0]
             self.qpos = torch.full((B,), self.n_action_steps, dtype=torch.long, device=o.device)

@@ -45,9 +45,9 @@ def default_rows(auto_steps: list[int] | None) -> list[Row]:
 def observation_sample(checkpoint: str, n: int = 256, seed: int = 0) -> torch.Tensor:
     """Real (n, To, obs_dim) observation histories from the policy's dataset, for latency timing."""
     from rtidp.data.dataset import build_dataset
-    from rtidp.model.checkpoint import load_policy
+    from rtidp.interop import load_policy_any
 
-    policy = load_policy(checkpoint)
+    policy = load_policy_any(checkpoint)
     data = build_dataset(policy.cfg)
     idx = torch.randint(len(data.train_windows), (n,), generator=torch.Generator().manual_seed(seed))
     obs, _ = data.batch(data.train_windows, idx)
@@ -68,7 +68,7 @@ def compare(
 ) -> list[dict[str, Any]]:
     """Evaluate every row on the same seeds, then time each at batch 1; returns one result dict per row."""
     from rtidp.evaluate.bench import bench
-    from rtidp.model.checkpoint import load_policy
+    from rtidp.interop import load_policy_any
 
     batch = group_per_worker(n_episodes, workers)
     results = []
@@ -87,7 +87,7 @@ def compare(
         bar.set_postfix_str(f"latency {row.name}")
         ckpt = res["checkpoint"]
         if ckpt not in loaded:
-            loaded[ckpt] = (load_policy(ckpt), observation_sample(ckpt))
+            loaded[ckpt] = (load_policy_any(ckpt), observation_sample(ckpt))
         policy, obs = loaded[ckpt]
         calls = latency_calls if row.spec.kind == "rti" or (row.spec.num_inference_steps or 100) < 50 else max(20, latency_calls // 5)
         res["latency"] = bench(policy, [row.spec], batches=(1,), backend=backend, n_calls=calls, warmup=5, obs=obs)[0]

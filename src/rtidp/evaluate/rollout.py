@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from rtidp.control.controller import RTIController
 from rtidp.envs.registry import default_max_steps, make_env
-from rtidp.model.checkpoint import load_policy
+from rtidp.interop import load_policy_any
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.sampling.factory import SamplerSpec
 
@@ -43,6 +43,7 @@ class EvalConfig:
     threads_per_worker: int | None = None
     video_dir: str | None = None
     video_episodes: int = 2
+    trust_pickle: bool = False  # diffusion_policy .ckpt: admit globals outside the allowlist
 
     def seeds(self) -> list[int]:
         return list(range(self.seed_start, self.seed_start + self.n_episodes))
@@ -148,7 +149,7 @@ _WORKER: dict[str, Any] = {}
 
 def _init_worker(cfg: EvalConfig) -> None:
     torch.set_num_threads(cfg.threads())
-    policy = load_policy(cfg.checkpoint)
+    policy = load_policy_any(cfg.checkpoint, cfg.trust_pickle)
     controller = RTIController.from_policy(policy, cfg.sampler, cfg.n_action_steps)
     _WORKER.update(cfg=cfg, policy=policy, controller=controller, calls=0)
 
@@ -166,7 +167,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
 
     if cfg.n_episodes < 1:
         raise ValueError("n_episodes must be >= 1")
-    policy = load_policy(cfg.checkpoint)  # validate before spawning workers
+    policy = load_policy_any(cfg.checkpoint, cfg.trust_pickle)  # validate before spawning workers
     if cfg.max_steps is None:
         cfg = dataclasses.replace(cfg, max_steps=default_max_steps(policy.cfg.task))
     if cfg.video_dir and policy.cfg.task != "pusht_state":

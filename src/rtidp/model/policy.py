@@ -38,6 +38,17 @@ class DiffusionPolicy(nn.Module):
         return self.cfg.data.n_obs_steps
 
     @property
+    def inpaint(self) -> bool:
+        """diffusion_policy's obs-inpainting variant: the sample holds (action, obs) per step, the first To obs fixed."""
+        return not self.cfg.model.obs_as_global_cond
+
+    @property
+    def sample_dim(self) -> int:
+        """Channels of the denoised sample: the action, plus the observation for inpainting policies."""
+        m = self.cfg.model
+        return m.action_dim + m.obs_dim if self.inpaint else m.action_dim
+
+    @property
     def action_start(self) -> int:
         """Index in a chunk of the first action to execute (To - 1; To under diffusion_policy's non-oa convention)."""
         s = self.cfg.data.action_start
@@ -54,7 +65,8 @@ class DiffusionPolicy(nn.Module):
         return scale_dims(n, d.dims, d.scale_factor) if d.scale_factor else n
 
     def from_model_space(self, chunk: torch.Tensor) -> torch.Tensor:
-        """Inverse of to_model_space, then discrete dims snapped to +-1."""
+        """Inverse of to_model_space (of a chunk's action channels), then discrete dims snapped to +-1."""
+        chunk = chunk[..., : self.cfg.model.action_dim]
         d = self.cfg.discrete
         if d.scale_factor:
             chunk = unscale_dims(chunk, d.dims, d.scale_factor)
@@ -73,10 +85,20 @@ class DiffusionPolicy(nn.Module):
         return self.global_cond(window[:, : self.n_obs_steps])
 
     def eps(self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
+        """Predicted noise. Inpainting policies first overwrite the sample's first To observations with the
+        conditioning, as diffusion_policy does before every network call; the reverse step is elementwise, so the
+        overwritten entries never reach the actions."""
+        if self.inpaint:
+            A, To = self.cfg.model.action_dim, self.n_obs_steps
+            sample = sample.clone()
+            sample[:, :To, A:] = global_cond.reshape(sample.shape[0], To, -1)
+            return self.model(sample, timestep, None)
         return self.model(sample, timestep, global_cond)
 
     def compute_loss(self, obs: torch.Tensor, action: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Epsilon-prediction MSE on a batch of raw windows obs (B, T, O), action (B, T, A)."""
+        if self.inpaint:
+            raise NotImplementedError("training obs-inpainting policies is not supported; use obs_as_global_cond")
         naction = self.to_model_space(action)
         cond = self.window_cond(obs)
         noise = torch.randn(naction.shape, generator=generator, dtype=naction.dtype)
@@ -106,7 +128,7 @@ class DiffusionPolicy(nn.Module):
         if not torch.isfinite(obs).all():
             raise ValueError("obs contains NaN or inf")
         cond = self.global_cond(obs)
-        shape = (obs.shape[0], self.horizon, self.cfg.model.action_dim)
+        shape = (obs.shape[0], self.horizon, self.sample_dim)
         sampler = sampler or FullSampler(self.cfg.noise)
         nchunk = sampler.sample(self.eps if eps is None else eps, cond, shape, generator=generator)
         chunk = self.from_model_space(nchunk)

@@ -44,6 +44,8 @@ def make_eps(
         raise ValueError(f"batch_sizes must be positive, got {tuple(batch_sizes)}")
     if backend == "eager":
         return torch.inference_mode()(policy.eps)
+    if policy.inpaint:
+        raise ValueError(f"backend {backend!r} compiles the network alone; obs-inpainting policies run on 'eager' only")
     if backend == "onnx":
         fn: EpsFn = OnnxEps(policy, onnx_path)
     else:
@@ -74,7 +76,7 @@ def max_abs_diff(fn: EpsFn, policy: DiffusionPolicy, batch_sizes: Sequence[int],
 
 def sample_shape(policy: DiffusionPolicy) -> tuple[int, int]:
     """(T, A) of one sample."""
-    return policy.horizon, policy.cfg.model.action_dim
+    return policy.horizon, policy.sample_dim
 
 
 def graph_timestep(timestep: torch.Tensor | int, batch: int) -> torch.Tensor:

@@ -150,9 +150,10 @@ class ConditionalUnet1D(nn.Module):
 
     @classmethod
     def from_config(cls, cfg: ModelConfig, n_obs_steps: int) -> "ConditionalUnet1D":
+        inpaint = not cfg.obs_as_global_cond
         return cls(
-            input_dim=cfg.action_dim,
-            global_cond_dim=cfg.obs_dim * n_obs_steps,
+            input_dim=cfg.action_dim + cfg.obs_dim if inpaint else cfg.action_dim,
+            global_cond_dim=0 if inpaint else cfg.obs_dim * n_obs_steps,
             diffusion_step_embed_dim=cfg.diffusion_step_embed_dim,
             down_dims=tuple(cfg.down_dims),
             kernel_size=cfg.kernel_size,
@@ -160,7 +161,7 @@ class ConditionalUnet1D(nn.Module):
             cond_predict_scale=cfg.cond_predict_scale,
         )
 
-    def forward(self, sample: torch.Tensor, timestep: torch.Tensor | int, global_cond: torch.Tensor) -> torch.Tensor:
+    def forward(self, sample: torch.Tensor, timestep: torch.Tensor | int, global_cond: torch.Tensor | None = None) -> torch.Tensor:
         x = sample.transpose(1, 2)
         if not torch.is_tensor(timestep):
             timestep = torch.tensor([timestep], dtype=torch.long, device=sample.device)
@@ -168,7 +169,9 @@ class ConditionalUnet1D(nn.Module):
             timestep = timestep[None].to(sample.device)
         timestep = timestep.expand(sample.shape[0])
         enc = self.diffusion_step_encoder  # the sinusoidal embedding is float32; the layers after it take the sample's dtype
-        feature = torch.cat([enc[1:](enc[0](timestep).to(sample.dtype)), global_cond], dim=-1)
+        feature = enc[1:](enc[0](timestep).to(sample.dtype))
+        if global_cond is not None:
+            feature = torch.cat([feature, global_cond], dim=-1)
         skips = []
         for resnet, resnet2, down in self.down_modules:
             x = resnet2(resnet(x, feature), feature)

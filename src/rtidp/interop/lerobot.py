@@ -1,0 +1,195 @@
+"""LeRobot DiffusionPolicy folders under RTI: `config.json` + `model.safetensors` (+ processor files).
+
+LeRobot's U-Net is Chi et al.'s ConditionalUnet1D under other module names; this maps them onto rtidp's
+network one to one. Normalisation statistics live in the pre/post-processor files (0.4.x:
+`policy_preprocessor*.json` + `*_normalizer_processor.safetensors`) or, in older releases, as buffers
+inside `model.safetensors` (`normalize_inputs.buffer_<key>.<stat>`); either becomes rtidp's affine
+normaliser. LeRobot conditions on [state, environment state] per observation step; a policy over the
+Push-T state (agent position, 2) and our 9 T keypoints (18) runs in rtidp's Push-T env, whose
+observation is [keypoints, agent], through a column reorder (`data.obs_index`).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file
+
+from rtidp.config import DataConfig, ModelConfig, NoiseConfig, PolicyConfig
+from rtidp.model.checkpoint import CheckpointError
+from rtidp.model.policy import DiffusionPolicy
+
+STATE, ENV_STATE, ACTION = "observation.state", "observation.environment_state", "action"
+NORM_EPS = 1e-8  # LeRobot's normalizer eps
+LEGACY_PREFIXES = ("normalize_inputs.", "normalize_targets.", "unnormalize_outputs.")
+
+
+class UnsupportedLeRobotPolicy(CheckpointError):
+    """The folder holds a LeRobot policy rtidp cannot run (named in the message)."""
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{path}: not readable JSON: {e}") from e
+    if not isinstance(d, dict):
+        raise CheckpointError(f"{path}: expected a JSON object")
+    return d
+
+
+def _read_tensors(path: Path) -> dict[str, torch.Tensor]:
+    if not path.is_file():
+        raise CheckpointError(f"{path}: file missing")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, RuntimeError) as e:
+        raise CheckpointError(f"{path}: not a readable safetensors file (truncated or corrupt?): {e}") from e
+
+
+def unet_key(key: str) -> str:
+    """A LeRobot `diffusion.unet.*` parameter name as rtidp's (diffusion_policy's) ConditionalUnet1D names it."""
+    k = key[len("diffusion.unet."):]
+    k = re.sub(r"\.conv1\.", ".blocks.0.", k)
+    k = re.sub(r"\.conv2\.", ".blocks.1.", k)
+    return re.sub(r"^((?:down|up)_modules\.\d+\.2)\.(weight|bias)$", r"\1.conv.\2", k)
+
+
+def _features(cfg: dict, path: Path) -> tuple[dict[str, int], int]:
+    inputs, outputs = cfg.get("input_features") or {}, cfg.get("output_features") or {}
+    images = [k for k, f in inputs.items() if f.get("type") == "VISUAL"]
+    if images:
+        raise UnsupportedLeRobotPolicy(f"{path}: image inputs {images} need LeRobot's RGB encoder, which rtidp does not "
+                                       "have; state / environment-state policies load")
+    unknown = sorted(set(inputs) - {STATE, ENV_STATE})
+    if unknown:
+        raise UnsupportedLeRobotPolicy(f"{path}: input features {unknown} are not supported "
+                                       f"(only {STATE!r} and {ENV_STATE!r})")
+    if STATE not in inputs:
+        raise UnsupportedLeRobotPolicy(f"{path}: config has no {STATE!r} input; LeRobot's DiffusionPolicy needs one")
+    if ACTION not in outputs:
+        raise CheckpointError(f"{path}: config has no {ACTION!r} output feature")
+    dims = {k: int(inputs[k]["shape"][0]) for k in (STATE, ENV_STATE) if k in inputs}
+    return dims, int(outputs[ACTION]["shape"][0])
+
+
+def _stats(folder: Path, model_tensors: dict[str, torch.Tensor], cfg: dict) -> tuple[dict[str, dict[str, torch.Tensor]], dict[str, str], bool]:
+    """Per-feature stats {key: {min, max, mean, std}}, the norm map {feature type: mode}, and whether legacy."""
+    legacy = {k: v for k, v in model_tensors.items() if k.startswith(LEGACY_PREFIXES)}
+    norm_map = dict(cfg.get("normalization_mapping") or {})
+    stats: dict[str, dict[str, torch.Tensor]] = {}
+    if legacy:  # older releases: buffers named <module>.buffer_<key with '.' as '_'>.<stat>
+        names = {k.replace(".", "_"): k for k in (STATE, ENV_STATE, ACTION)}
+        for k, v in legacy.items():
+            m = re.fullmatch(r"\w+\.buffer_(\w+)\.(min|max|mean|std)", k)
+            if m and m.group(1) in names:
+                stats.setdefault(names[m.group(1)], {})[m.group(2)] = v.float()
+        return stats, norm_map, True
+    for name in ("policy_preprocessor.json", "policy_postprocessor.json"):
+        p = folder / name
+        if not p.is_file():
+            continue
+        for step in _read_json(p).get("steps", []):
+            if step.get("registry_name") in ("normalizer_processor", "unnormalizer_processor") and step.get("state_file"):
+                norm_map = dict(step.get("config", {}).get("norm_map") or norm_map)
+                for flat, v in _read_tensors(folder / step["state_file"]).items():
+                    key, stat = flat.rsplit(".", 1)
+                    stats.setdefault(key, {})[stat] = v.float()
+    if not stats:
+        raise CheckpointError(f"{folder}: no normalisation statistics found (neither policy_preprocessor*.json with a "
+                              "normalizer state file, nor normalize_* buffers in model.safetensors)")
+    return stats, norm_map, False
+
+
+def _affine(key: str, ftype: str, dim: int, stats: dict, norm_map: dict, legacy: bool, path: Path) -> tuple[torch.Tensor, torch.Tensor]:
+    """(scale, offset) with normalize(x) = x * scale + offset equal to LeRobot's normalisation of `key`."""
+    mode = norm_map.get(ftype, "IDENTITY")
+    if mode == "IDENTITY" or key not in stats:
+        return torch.ones(dim), torch.zeros(dim)
+    s = stats[key]
+    if mode == "MIN_MAX":
+        if "min" not in s or "max" not in s:
+            raise CheckpointError(f"{path}: MIN_MAX normalisation of {key!r} needs min and max statistics")
+        rng = s["max"] - s["min"]
+        denom = rng + NORM_EPS if legacy else torch.where(rng == 0, torch.full_like(rng, NORM_EPS), rng)
+        scale = 2.0 / denom
+        return scale, -s["min"] * scale - 1.0
+    if mode == "MEAN_STD":
+        if "mean" not in s or "std" not in s:
+            raise CheckpointError(f"{path}: MEAN_STD normalisation of {key!r} needs mean and std statistics")
+        scale = 1.0 / (s["std"] + NORM_EPS)
+        return scale, -s["mean"] * scale
+    raise UnsupportedLeRobotPolicy(f"{path}: normalisation mode {mode!r} of {key!r} is not supported")
+
+
+def load_lerobot_policy(folder: str | Path, task: str | None = None) -> DiffusionPolicy:
+    """An rtidp policy from a LeRobot DiffusionPolicy folder.
+
+    task None: 'pusht_state' when the inputs are a 2-d state and an 18-d environment state (the 9 T keypoints
+    rtidp's Push-T env observes), with the observation reordered to LeRobot's [state, env state]; else the
+    policy's own layout under task 'lerobot' (usable through RTIController, not `rtidp eval`).
+    """
+    folder = Path(folder)
+    cfg = _read_json(folder / "config.json")
+    if cfg.get("type") != "diffusion":
+        raise UnsupportedLeRobotPolicy(f"{folder}: config type is {cfg.get('type')!r}; rtidp loads LeRobot 'diffusion' policies")
+    dims, action_dim = _features(cfg, folder)
+    if int(cfg.get("n_groups", 8)) != 8:
+        raise UnsupportedLeRobotPolicy(f"{folder}: n_groups {cfg['n_groups']}: LeRobot's final conv block keeps 8 groups "
+                                       "whatever n_groups says, which rtidp's network does not model")
+    if cfg.get("noise_scheduler_type", "DDPM") not in ("DDPM", "DDIM"):
+        raise UnsupportedLeRobotPolicy(f"{folder}: noise_scheduler_type {cfg.get('noise_scheduler_type')!r} is not supported")
+    obs_dim = sum(dims.values())
+    To = int(cfg["n_obs_steps"])
+    pusht = dims == {STATE: 2, ENV_STATE: 18}
+    task = task or ("pusht_state" if pusht else "lerobot")
+    obs_index: tuple[int, ...] = ()
+    if task == "pusht_state":
+        if not pusht:
+            raise UnsupportedLeRobotPolicy(f"{folder}: task pusht_state needs a 2-d state and an 18-d environment state, got {dims}")
+        obs_index = (18, 19, *range(18))  # env obs [keypoints 18, agent 2] -> LeRobot's [state, env state]
+    tensors = _read_tensors(folder / "model.safetensors")
+    pcfg = PolicyConfig(
+        task=task,
+        data=DataConfig(path=None, horizon=int(cfg["horizon"]), n_obs_steps=To,
+                        n_action_steps=int(cfg["n_action_steps"]), action_start=To - 1, obs_index=obs_index),
+        model=ModelConfig(obs_dim=obs_dim, action_dim=action_dim, down_dims=tuple(int(d) for d in cfg["down_dims"]),
+                          kernel_size=int(cfg.get("kernel_size", 5)), n_groups=8,
+                          diffusion_step_embed_dim=int(cfg.get("diffusion_step_embed_dim", 128)),
+                          cond_predict_scale=bool(cfg.get("use_film_scale_modulation", True))),
+        noise=NoiseConfig(num_train_timesteps=int(cfg.get("num_train_timesteps", 100)),
+                          beta_start=float(cfg.get("beta_start", 0.0001)), beta_end=float(cfg.get("beta_end", 0.02)),
+                          beta_schedule=str(cfg.get("beta_schedule", "squaredcos_cap_v2")),
+                          clip_sample=bool(cfg.get("clip_sample", True)),
+                          clip_sample_range=float(cfg.get("clip_sample_range", 1.0)),
+                          prediction_type=str(cfg.get("prediction_type", "epsilon"))),
+    )
+    policy = DiffusionPolicy(pcfg)
+    weights = {unet_key(k): v for k, v in tensors.items() if k.startswith("diffusion.unet.")}
+    expected = policy.model.state_dict()
+    missing, extra = sorted(set(expected) - set(weights)), sorted(set(weights) - set(expected))
+    if missing or extra:
+        raise CheckpointError(f"{folder}: model.safetensors does not match config.json's network: missing "
+                              f"{missing[:3]}, unexpected {extra[:3]}")
+    for k, v in expected.items():
+        if weights[k].shape != v.shape:
+            raise CheckpointError(f"{folder}: tensor {k!r} has shape {tuple(weights[k].shape)}, config.json implies {tuple(v.shape)}")
+    policy.model.load_state_dict(weights)
+    stats, norm_map, legacy = _stats(folder, tensors, cfg)
+    types = {STATE: "STATE", ENV_STATE: "ENV"}
+    parts = [_affine(k, types[k], d, stats, norm_map, legacy, folder) for k, d in dims.items()]  # LeRobot's order
+    policy.obs_normalizer.scale.copy_(torch.cat([p[0] for p in parts]))
+    policy.obs_normalizer.offset.copy_(torch.cat([p[1] for p in parts]))
+    a_scale, a_offset = _affine(ACTION, "ACTION", action_dim, stats, norm_map, legacy, folder)
+    policy.action_normalizer.scale.copy_(a_scale)
+    policy.action_normalizer.offset.copy_(a_offset)
+    policy.eval()
+    policy.info = {"source": "lerobot", "path": str(folder), "legacy_normalization": legacy,  # type: ignore[attr-defined]
+                   "noise_scheduler_type": cfg.get("noise_scheduler_type", "DDPM"),
+                   "num_inference_steps": cfg.get("num_inference_steps"), "drop_n_last_frames": cfg.get("drop_n_last_frames")}
+    return policy

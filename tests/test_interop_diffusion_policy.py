@@ -1,0 +1,210 @@
+"""diffusion_policy checkpoints and live policies under rtidp, against goldens recorded by diffusion_policy itself.
+
+Fixtures: tests/fixtures/diffusion_policy/*.ckpt were written by diffusion_policy's own workspace save
+(scripts/fixtures/make_diffusion_policy_fixture.py, commit and versions in its README); the goldens are
+outputs of the reloaded diffusion_policy policy object (diffusers 0.11.1, as diffusion_policy pins).
+"""
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+from diffusers import DDPMScheduler
+from safetensors.torch import load_file
+
+from rtidp import RTIController
+from rtidp.cli import main
+from rtidp.interop import load_policy_any
+from rtidp.interop.diffusion_policy import DPPolicyRTI, UnsupportedPolicyError, load_dp_checkpoint
+from rtidp.interop.safe_pickle import UnsafePickleError, load_checkpoint, to_plain
+from rtidp.model.checkpoint import CheckpointError, load_policy
+from rtidp.sampling.factory import SamplerSpec
+from rtidp.sampling.full import FullSampler
+
+FIX = Path(__file__).parent / "fixtures" / "diffusion_policy"
+VARIANTS = ("global", "inpaint")
+
+
+def _ckpt(v):
+    return FIX / f"pusht_lowdim_{v}.ckpt"
+
+
+def _golden(v):
+    return load_file(str(FIX / f"pusht_lowdim_{v}_golden.safetensors"))
+
+
+@pytest.fixture(scope="module", params=VARIANTS)
+def loaded(request):
+    return request.param, load_dp_checkpoint(_ckpt(request.param)), _golden(request.param)
+
+
+def test_network_and_normalizer_match_diffusion_policy(loaded):
+    v, policy, g = loaded
+    with torch.no_grad():
+        out = policy.model(g["eps_x"], g["eps_t"], g.get("eps_cond"))
+    assert (out - g["eps_out"]).abs().max().item() <= 1e-5
+    for name in ("obs", "action"):
+        norm = getattr(policy, f"{name}_normalizer")
+        assert torch.equal(norm.scale, g[f"normalizer_{name}_scale"]) and torch.equal(norm.offset, g[f"normalizer_{name}_offset"])
+    assert policy.cfg.data.action_start == 1  # oa_step_convention: True
+    assert policy.cfg.model.obs_as_global_cond == (v == "global")
+
+
+def test_full_ddpm_chunk_matches_with_the_same_noise(loaded):
+    """diffusers 0.11 computes the step variance from the stored betas, newer ones from alphas_cumprod: ~2e-5."""
+    v, policy, g = loaded
+    seed = int(g["chunk_seed"])
+    cond = policy.global_cond(g["obs"])
+    n = FullSampler(policy.cfg.noise).sample(policy.eps, cond, (3, 16, policy.sample_dim), torch.Generator().manual_seed(seed))
+    assert (n[..., :2] - g["nchunk"][..., :2]).abs().max().item() <= 1e-4
+    torch.manual_seed(seed)  # diffusion_policy's predict_action draws from the global generator
+    out = policy.predict_action(g["obs"])
+    norm = policy.action_normalizer.normalize
+    assert (norm(out["action_pred"]) - norm(g["action_pred"])).abs().max().item() <= 1e-4
+    assert out["action"].shape == g["action"].shape == (3, 8, 2)
+    assert (norm(out["action"]) - norm(g["action"])).abs().max().item() <= 1e-4
+
+
+def test_ema_weights_are_the_default(loaded):
+    v, policy, g = loaded
+    raw = load_dp_checkpoint(_ckpt(v), use_ema=False)
+    with torch.no_grad():
+        assert not torch.equal(raw.model(g["eps_x"], g["eps_t"], g.get("eps_cond")), g["eps_out"])
+
+
+def test_rti_runs_and_import_round_trips(loaded, tmp_path):
+    v, policy, g = loaded
+    ctl = RTIController.from_policy(policy, SamplerSpec("rti", rti_steps=(2, 1, 0)), generator=torch.Generator().manual_seed(0))
+    for k in range(3):
+        a = ctl.select_action(g["obs"][:, -1])
+    assert a.shape == (3, 2) and ctl.last_nfe == 3 and torch.isfinite(a).all()
+    out = tmp_path / "imported.safetensors"
+    assert main(["import", str(_ckpt(v)), "--out", str(out)]) == 0
+    again = load_policy(out)
+    assert again.cfg.to_dict() == policy.cfg.to_dict()
+    for a_, b_ in zip(again.state_dict().values(), policy.state_dict().values()):
+        assert torch.equal(a_, b_)
+    assert again.info["imported_from"] == str(_ckpt(v)) and again.info["weights_from"] == "ema_model"
+    assert main(["import", str(_ckpt(v)), "--out", str(out)]) == 2  # never overwrites silently
+
+
+def test_eval_cli_runs_a_ckpt_directly(tmp_path):
+    out = tmp_path / "r.json"
+    rc = main(["eval", "--checkpoint", str(_ckpt("global")), "--sampler", "rti", "--rti-steps", "2,1,0", "--episodes", "1",
+               "--max-steps", "6", "--workers", "1", "--json", str(out)])
+    assert rc == 0 and out.is_file()
+
+
+class _Norm:
+    def __init__(self, scale, offset):
+        self.scale, self.offset = scale, offset
+
+    def normalize(self, x):
+        return x * self.scale + self.offset
+
+    def unnormalize(self, x):
+        return (x - self.offset) / self.scale
+
+
+class _Net(torch.nn.Module):
+    """diffusion_policy's ConditionalUnet1D call signature over the loaded weights."""
+
+    def __init__(self, unet):
+        super().__init__()
+        self.unet = unet
+
+    def forward(self, sample, timestep, local_cond=None, global_cond=None):
+        assert local_cond is None
+        return self.unet(sample, timestep, global_cond)
+
+
+class _DPPolicy:
+    """The attributes of a live DiffusionUnetLowdimPolicy that the wrapper reads (values from the loaded .ckpt)."""
+
+    def __init__(self, p):
+        n = p.cfg.noise
+        self.model = _Net(p.model)
+        self.normalizer = {"obs": _Norm(p.obs_normalizer.scale, p.obs_normalizer.offset),
+                           "action": _Norm(p.action_normalizer.scale, p.action_normalizer.offset)}
+        self.noise_scheduler = DDPMScheduler(num_train_timesteps=n.num_train_timesteps, beta_start=n.beta_start,
+                                             beta_end=n.beta_end, beta_schedule=n.beta_schedule,
+                                             variance_type=n.variance_type, clip_sample=n.clip_sample,
+                                             prediction_type=n.prediction_type)
+        self.horizon, self.n_obs_steps, self.n_action_steps = 16, 2, 8
+        self.action_dim, self.obs_dim = 2, 20
+        self.obs_as_global_cond, self.oa_step_convention, self.pred_action_steps_only = True, True, False
+
+
+def test_live_policy_wrapper_keeps_predict_action_and_reset():
+    policy, g = load_dp_checkpoint(_ckpt("global")), _golden("global")
+    rti = DPPolicyRTI(_DPPolicy(policy), steps=(2, 1, 0), n_action_steps=1)
+    torch.manual_seed(int(g["chunk_seed"]))  # same global draws as diffusion_policy's predict_action
+    first = rti.predict_action({"obs": g["obs"]})
+    norm = policy.action_normalizer.normalize
+    assert first["action"].shape == (3, 1, 2) and first["action_pred"].shape == (3, 16, 2)
+    assert (norm(first["action_pred"]) - norm(g["action_pred"])).abs().max().item() <= 1e-4
+    assert rti.controller.last_nfe == 100
+    second = rti.predict_action({"obs": g["obs"]})
+    assert rti.controller.last_nfe == 3 and torch.isfinite(second["action"]).all()
+    rti.reset(torch.tensor([False, True, False]))
+    rti.predict_action({"obs": g["obs"]})
+    assert rti.controller.last_nfe == pytest.approx((3 + 100 + 3) / 3)
+    rti.reset()
+    rti.predict_action({"obs": g["obs"]})
+    assert rti.controller.last_nfe == 100
+    with pytest.raises(KeyError, match="'obs'"):
+        rti.predict_action({"state": g["obs"]})
+
+
+class _Evil:
+    def __reduce__(self):
+        return (os.system, ("touch rtidp_pwned_marker",))
+
+
+def test_restricted_unpickler_refuses_code_and_runs_nothing(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    bad = tmp_path / "evil.ckpt"
+    torch.save({"cfg": {"policy": {}}, "state_dicts": {}, "pickles": {"x": _Evil()}}, bad)
+    with pytest.raises(UnsafePickleError, match="system"):
+        load_dp_checkpoint(bad)
+    assert not (tmp_path / "rtidp_pwned_marker").exists()
+    assert main(["eval", "--checkpoint", str(bad), "--episodes", "1"]) == 2
+    assert not (tmp_path / "rtidp_pwned_marker").exists()
+    # the real checkpoint's omegaconf objects come back as inert stand-ins, converted to plain data
+    payload = load_checkpoint(_ckpt("global"))
+    cfg = to_plain(payload["cfg"])
+    assert cfg["policy"]["noise_scheduler"]["beta_schedule"] == "squaredcos_cap_v2"
+    assert type(payload["cfg"]).__module__ == "rtidp.interop.safe_pickle"
+
+
+def _with_cfg(tmp_path, edit):
+    payload = load_checkpoint(_ckpt("global"))
+    cfg = to_plain(payload["cfg"])
+    edit(cfg)
+    path = tmp_path / "edited.ckpt"
+    torch.save({"cfg": cfg, "state_dicts": payload["state_dicts"], "pickles": {}}, path)
+    return path
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda c: c["policy"].update(_target_="diffusion_policy.policy.diffusion_unet_hybrid_image_policy.DiffusionUnetHybridImagePolicy"), "image encoder"),
+    (lambda c: c["policy"].update(_target_="diffusion_policy.policy.diffusion_transformer_lowdim_policy.DiffusionTransformerLowdimPolicy"), "transformer"),
+    (lambda c: c["policy"].update(_target_="my_lab.policies.Custom"), "unknown policy _target_"),
+    (lambda c: c["policy"].update(pred_action_steps_only=True), "pred_action_steps_only"),
+    (lambda c: c["policy"]["noise_scheduler"].update(_target_="diffusers.EulerDiscreteScheduler"), "unknown noise scheduler"),
+    (lambda c: c["policy"]["model"].update(down_dims=[16, 32, 128]), "does not match|shape"),
+])
+def test_unsupported_checkpoints_are_named(tmp_path, edit, message):
+    with pytest.raises(CheckpointError, match=message):
+        load_policy_any(_with_cfg(tmp_path, edit))
+
+
+def test_corrupt_and_missing_ckpt(tmp_path):
+    with pytest.raises(CheckpointError, match="not found"):
+        load_dp_checkpoint(tmp_path / "nope.ckpt")
+    cut = tmp_path / "cut.ckpt"
+    cut.write_bytes(_ckpt("global").read_bytes()[:100_000])
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        load_dp_checkpoint(cut)
+    assert issubclass(UnsupportedPolicyError, CheckpointError)
