@@ -72,6 +72,7 @@ class NoiseConfig:
     clip_sample: bool = True
     clip_sample_range: float = 1.0
     prediction_type: str = "epsilon"
+    num_inference_steps: int | None = None  # the policy's own step count for a full denoise (None: all train steps)
 
 
 @dataclass

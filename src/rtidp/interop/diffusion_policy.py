@@ -85,6 +85,7 @@ def policy_config(cfg: dict, path: Path) -> PolicyConfig:
         clip_sample=bool(sched.get("clip_sample", True)),
         clip_sample_range=float(sched.get("clip_sample_range", 1.0)),
         prediction_type=str(sched.get("prediction_type", "epsilon")),
+        num_inference_steps=p.get("num_inference_steps"),
     )
     data = DataConfig(
         path=None,

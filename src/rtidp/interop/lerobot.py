@@ -167,7 +167,8 @@ def load_lerobot_policy(folder: str | Path, task: str | None = None) -> Diffusio
                           beta_schedule=str(cfg.get("beta_schedule", "squaredcos_cap_v2")),
                           clip_sample=bool(cfg.get("clip_sample", True)),
                           clip_sample_range=float(cfg.get("clip_sample_range", 1.0)),
-                          prediction_type=str(cfg.get("prediction_type", "epsilon"))),
+                          prediction_type=str(cfg.get("prediction_type", "epsilon")),
+                          num_inference_steps=cfg.get("num_inference_steps")),
     )
     policy = DiffusionPolicy(pcfg)
     weights = {unet_key(k): v for k, v in tensors.items() if k.startswith("diffusion.unet.")}

@@ -7,13 +7,14 @@ from diffusers import DDPMScheduler
 
 from rtidp.sampling.base import EpsFn
 from rtidp.sampling.ddpm_step import DDPMStep
-from rtidp.sampling.noise import Schedule, ddim_scheduler, ddpm_scheduler, num_train_timesteps
+from rtidp.sampling.noise import Schedule, ddim_scheduler, ddpm_scheduler, noise_config, num_train_timesteps
 
 KINDS = ("ddpm", "ddim")
 
 
 class FullSampler:
-    """Denoise pure Gaussian noise over `num_inference_steps` steps of DDPM (default: all) or DDIM.
+    """Denoise pure Gaussian noise over `num_inference_steps` steps of DDPM or DDIM (default: the schedule's
+    own `num_inference_steps`, else all train steps).
 
     schedule: a NoiseConfig or a diffusers scheduler object (only its betas and settings are used).
     """
@@ -22,7 +23,8 @@ class FullSampler:
         if kind not in KINDS:
             raise ValueError(f"unknown sampler kind {kind!r}; expected 'ddpm' or 'ddim'")
         n_train = num_train_timesteps(schedule)
-        k = n_train if num_inference_steps is None else num_inference_steps
+        own = noise_config(schedule).num_inference_steps
+        k = num_inference_steps if num_inference_steps is not None else own or n_train
         if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= n_train:
             raise ValueError(f"num_inference_steps must be an integer in [1, {n_train}], got {num_inference_steps!r}")
         self.kind = kind

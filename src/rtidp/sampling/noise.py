@@ -55,6 +55,7 @@ def noise_config(schedule: Schedule) -> NoiseConfig:
         clip_sample=bool(c.get("clip_sample", True)),
         clip_sample_range=float(c.get("clip_sample_range", 1.0)),
         prediction_type=str(c.get("prediction_type", "epsilon")),
+        num_inference_steps=getattr(schedule, "num_inference_steps", None),
     )
 
 
