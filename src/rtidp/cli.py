@@ -15,12 +15,26 @@ def cmd_train(args: argparse.Namespace) -> int:
     from rtidp.config import PolicyConfig
     from rtidp.train.loop import Trainer
 
+    from rtidp.paths import check_writable_dir
+    from rtidp.train.loop import existing_run_files
+
     cfg = PolicyConfig.load(args.config)
     if args.dataset:
         cfg.data.path = args.dataset
-    if args.threads:
+    if args.threads is not None:
+        if args.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {args.threads}")
         cfg.train.num_threads = args.threads
+    if args.max_steps is not None and args.max_steps < 1:
+        raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
     out = Path(args.out or Path("runs") / Path(args.config).stem)
+    check_writable_dir(out, "--out")
+    found = existing_run_files(out)
+    if found and not args.resume and not args.overwrite:
+        raise FileExistsError(f"{out} already holds a run ({', '.join(found)}); pass --resume {out}/latest.safetensors "
+                              "to continue it or --overwrite to replace it")
+    if args.resume and not Path(args.resume).is_file():
+        raise FileNotFoundError(f"--resume: training checkpoint not found: {args.resume}")
     trainer = Trainer(cfg, out)
     if args.resume:
         trainer.load(args.resume)
@@ -32,6 +46,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     path = trainer.run(args.max_steps)
     print(f"step {trainer.step}, wall time {trainer.wall_time:.0f} s; policy written to {path}")
     return 0
+
+
+def check_positive(**values: int) -> None:
+    """Each named CLI integer is >= 1 (named as its --flag in the error)."""
+    for name, v in values.items():
+        if v is None or v < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
 
 
 def checkpoint_arg(args: argparse.Namespace) -> Path:
@@ -50,7 +71,10 @@ def cmd_import(args: argparse.Namespace) -> int:
     from rtidp.interop import load_policy_any, policy_format
     from rtidp.model.checkpoint import save_policy
 
+    from rtidp.paths import check_writable_file
+
     src, out = Path(args.source), Path(args.out)
+    check_writable_file(out, "--out")
     if not src.exists():
         print(f"error: not found: {src}", file=sys.stderr)
         return 2
@@ -80,11 +104,21 @@ def parse_int_list(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers like 2,1,0, got {text!r}") from None
 
 
+RTI_ONLY = {"rti_steps": "--rti-steps", "rti_steps_file": "--rti-steps-file", "guess": "--guess",
+            "step_kind": "--step-kind", "first_kind": "--first-kind", "clip_factor": "--clip-factor"}
+
+
 def sampler_spec(args: argparse.Namespace) -> "SamplerSpec":
+    """The sampler the arguments name; RTI-only options with another sampler are an error, not ignored."""
     from rtidp.sampling.factory import SamplerSpec
 
-    steps = args.rti_steps
+    given = [flag for name, flag in RTI_ONLY.items() if getattr(args, name) is not None]
+    if args.sampler != "rti" and given:
+        raise ValueError(f"{', '.join(given)} only apply to --sampler rti (got --sampler {args.sampler})")
+    steps = args.rti_steps or (2, 1, 0)
     if args.rti_steps_file:
+        if args.rti_steps:
+            raise ValueError("give --rti-steps or --rti-steps-file, not both")
         from rtidp.theory.tune import load_steps
 
         steps = tuple(load_steps(args.rti_steps_file))
@@ -92,9 +126,9 @@ def sampler_spec(args: argparse.Namespace) -> "SamplerSpec":
         kind=args.sampler,
         num_inference_steps=args.num_inference_steps,
         rti_steps=steps,
-        guess=args.guess,
-        step_kind=args.step_kind,
-        first_kind=args.first_kind,
+        guess=args.guess or "raw",
+        step_kind=args.step_kind or "ddpm",
+        first_kind=args.first_kind or "ddpm",
         clip_factor=args.clip_factor,
     )
 
@@ -103,11 +137,11 @@ def add_sampler_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sampler", default="ddpm", choices=["ddpm", "ddim", "rti"])
     p.add_argument("--num-inference-steps", type=int,
                    help="denoising steps of ddpm/ddim, or of RTI's first prediction (default: all 100 DDPM steps)")
-    p.add_argument("--rti-steps", type=parse_int_list, default=(2, 1, 0), help="RTI warm-start timesteps, e.g. 2,1,0")
+    p.add_argument("--rti-steps", type=parse_int_list, help="RTI warm-start timesteps (default 2,1,0)")
     p.add_argument("--rti-steps-file", help="JSON written by `rtidp tune-k` (overrides --rti-steps)")
-    p.add_argument("--guess", default="raw", choices=["raw", "renoise"], help="RTI: use the shifted chunk as is, or re-noise it to K'")
-    p.add_argument("--step-kind", default="ddpm", choices=["ddpm", "ddim"], help="RTI: scheduler of the warm steps")
-    p.add_argument("--first-kind", default="ddpm", choices=["ddpm", "ddim"],
+    p.add_argument("--guess", choices=["raw", "renoise"], help="RTI: use the shifted chunk as is (default), or re-noise it to K'")
+    p.add_argument("--step-kind", choices=["ddpm", "ddim"], help="RTI: scheduler of the warm steps (default ddpm)")
+    p.add_argument("--first-kind", choices=["ddpm", "ddim"],
                    help="RTI: sampler of each episode's first prediction (steps: --num-inference-steps)")
     p.add_argument("--clip-factor", type=float, help="RTI 'clip': snap the guess's discrete dims to +-1/factor (e.g. 10)")
 
@@ -128,14 +162,21 @@ def cmd_eval(args: argparse.Namespace) -> int:
         n_episodes=args.episodes,
         seed_start=args.seed_start,
         max_steps=args.max_steps,
-        n_action_steps=args.n_action_steps or (1 if spec.kind == "rti" else 8),
+        n_action_steps=args.n_action_steps if args.n_action_steps is not None else (1 if spec.kind == "rti" else 8),
         workers=args.workers,
         batch=args.batch,
         start=args.start,
         video_dir=args.video,
         video_episodes=args.video_episodes,
         trust_pickle=args.trust_pickle,
+        threads_per_worker=args.threads,
     )
+    from rtidp.paths import check_writable_dir, check_writable_file
+
+    if args.json:
+        check_writable_file(args.json, "--json")
+    if args.video:
+        check_writable_dir(args.video, "--video")
     summary = evaluate(cfg)
     print(format_summary(summary))
     if args.json:
@@ -150,10 +191,18 @@ def cmd_demos(args: argparse.Namespace) -> int:
 
     from rtidp.envs.demos import collect_to_file
 
+    from rtidp.paths import check_writable_file
+
     out = Path(args.out)
     if out.exists() and not args.overwrite:
         print(f"error: {out} exists; pass --overwrite to replace it", file=sys.stderr)
         return 2
+    check_positive(episodes=args.episodes, workers=args.workers)
+    if args.seed_start < 0:
+        raise ValueError(f"--seed-start must be >= 0, got {args.seed_start}")
+    check_writable_file(out, "--out")
+    if args.json:
+        check_writable_file(args.json, "--json")
     stats = collect_to_file(args.task, args.episodes, out, seed_start=args.seed_start, workers=args.workers)
     d = stats.as_dict()
     print(f"{args.task}: kept {d['succeeded']} of {d['attempted']} expert episodes (success rate {d['success_rate']:.3f}), "
@@ -172,9 +221,21 @@ def cmd_tune_k(args: argparse.Namespace) -> int:
     from rtidp.interop import load_policy_any
     from rtidp.theory.tune import format_table, save_steps, tune_k
 
+    import math
+
+    from rtidp.paths import check_writable_file
+
+    check_positive(threads=args.threads, pairs=args.pairs)
+    if not (math.isfinite(args.tolerance) and args.tolerance > 0):
+        raise ValueError(f"--tolerance must be a positive number, got {args.tolerance}")
+    if args.max_k < 0:
+        raise ValueError(f"--max-k must be >= 0, got {args.max_k}")
+    if args.clip_factor is not None and not (math.isfinite(args.clip_factor) and args.clip_factor > 0):
+        raise ValueError(f"--clip-factor must be a positive number, got {args.clip_factor}")
+    check_writable_file(args.out, "--out")
     ckpt = checkpoint_arg(args)
     torch.set_num_threads(args.threads)
-    policy = load_policy_any(ckpt, getattr(args, 'trust_pickle', False))
+    policy = load_policy_any(ckpt, args.trust_pickle)
     if args.dataset:
         policy.cfg.data.path = args.dataset
     result = tune_k(policy, build_dataset(policy.cfg), args.tolerance, candidates=range(0, args.max_k + 1),
@@ -208,11 +269,24 @@ def cmd_compare(args: argparse.Namespace) -> int:
         print(f"error: --skip {sorted(unknown)} names no row; rows: {[r.name for r in rows]}", file=sys.stderr)
         return 2
     rows = [r for r in rows if r.name not in args.skip]
+    if not rows:
+        raise ValueError("--skip left no row to compare")
+    from rtidp.envs.registry import default_max_steps
+    from rtidp.evaluate.rollout import EvalConfig
+    from rtidp.interop import load_policy_any
+    from rtidp.paths import check_writable_dir
+
+    EvalConfig(checkpoint=str(ckpt), n_episodes=args.episodes, seed_start=args.seed_start, workers=args.workers)  # validates
+    if args.latency_calls < 1:
+        raise ValueError(f"--latency-calls must be >= 1, got {args.latency_calls}")
+    check_writable_dir(args.out, "--out")
+    task = load_policy_any(ckpt, args.trust_pickle).cfg.task
     results = compare(str(ckpt), rows, args.episodes, args.seed_start, args.workers, args.latency_calls,
                       backend=args.backend)
+    starts = ", Diffusion Policy's starts" if task == "pusht_state" else ""
     header = (
-        f"Push-T state, policy `{ckpt.name}`, {args.episodes} episodes (seeds {args.seed_start}.."
-        f"{args.seed_start + args.episodes - 1}, Diffusion Policy's starts), max 300 steps. Latency: batch 1, "
+        f"Task {task}, policy `{ckpt.name}`, {args.episodes} episodes (seeds {args.seed_start}.."
+        f"{args.seed_start + args.episodes - 1}{starts}), max {default_max_steps(task)} steps. Latency: batch 1, "
         f"{platform.machine()} CPU, 2 threads, network backend {args.backend}, after warm-up. Command: `rtidp compare --episodes {args.episodes}"
         + "".join(f" --skip '{r}'" for r in args.skip) + "`\n"
     )
@@ -232,9 +306,22 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from rtidp.interop import load_policy_any
     from rtidp.sampling.factory import SamplerSpec
 
+    from rtidp.model.runtime import BACKENDS
+    from rtidp.paths import check_writable_file
+
+    unknown = [b for b in args.backend if b not in BACKENDS]
+    if unknown:
+        raise ValueError(f"--backend {','.join(unknown)} unknown; expected a comma-separated subset of {','.join(BACKENDS)}")
+    if not args.batch or min(args.batch) < 1:
+        raise ValueError(f"--batch sizes must be >= 1, got {','.join(map(str, args.batch)) or 'none'}")
+    check_positive(calls=args.calls, threads=args.threads)
+    if args.warmup < 0:
+        raise ValueError(f"--warmup must be >= 0, got {args.warmup}")
+    if args.json:
+        check_writable_file(args.json, "--json")
     ckpt = checkpoint_arg(args)
     torch.set_num_threads(args.threads)
-    policy = load_policy_any(ckpt, getattr(args, 'trust_pickle', False))
+    policy = load_policy_any(ckpt, args.trust_pickle)
     specs = [SamplerSpec("ddpm"), SamplerSpec("ddim", 3), SamplerSpec("rti", rti_steps=(2, 1, 0)),
              SamplerSpec("rti", rti_steps=(3, 1, 0))]
     obs = observation_sample(str(ckpt))
@@ -262,6 +349,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--max-steps", type=int, help="stop after this many steps (the LR schedule keeps the config's)")
     t.add_argument("--dataset", help="override the dataset path")
     t.add_argument("--threads", type=int, help="torch threads (default: the config's)")
+    t.add_argument("--overwrite", action="store_true", help="replace a run already in --out (default: refuse)")
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser("eval", help="evaluate a policy in the simulator")
@@ -277,6 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", help="write the full result (with per-episode scores) here")
     e.add_argument("--video", help="write GIFs of the first --video-episodes episodes into this folder")
     e.add_argument("--video-episodes", type=int, default=2)
+    e.add_argument("--threads", type=int, help="torch threads per worker (default: cores / workers)")
     e.set_defaults(func=cmd_eval)
 
     i = sub.add_parser("import", help="convert a diffusion_policy .ckpt or a LeRobot policy folder into an rtidp checkpoint")
@@ -347,8 +436,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (CheckpointError, DatasetError, ConfigError, StepsFileError, FileNotFoundError, ValueError,
-            FloatingPointError) as e:
+    except (CheckpointError, DatasetError, ConfigError, StepsFileError, FileNotFoundError, FileExistsError, ValueError,
+            FloatingPointError, NotImplementedError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 

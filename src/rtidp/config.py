@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,6 +17,26 @@ PUSHT_ZARR_ENV = "RTIDP_PUSHT_ZARR"
 
 class ConfigError(ValueError):
     """A configuration file or dictionary has a missing, unknown or ill-typed field."""
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_num(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _require(ok: bool, field_name: str, rule: str, value: Any) -> None:
+    if not ok:
+        raise ConfigError(f"{field_name} {rule}, got {value!r}")
+
+
+def _int_at_least(obj: Any, section: str, name: str, low: int, optional: bool = False) -> None:
+    v = getattr(obj, name)
+    if optional and v is None:
+        return
+    _require(_is_int(v) and v >= low, f"{section}.{name}", f"must be an integer >= {low}" + (" or null" if optional else ""), v)
 
 
 def default_pusht_zarr() -> Path:
@@ -38,6 +59,21 @@ class DataConfig:
     action_start: int | None = None  # first executed action in a chunk; None: n_obs_steps - 1 (DP, LeRobot)
     obs_index: tuple[int, ...] = ()  # environment obs columns in the network's order; (): as they come
 
+    def __post_init__(self) -> None:
+        for name, low in (("horizon", 1), ("n_obs_steps", 1), ("n_action_steps", 1), ("split_seed", 0)):
+            _int_at_least(self, "data", name, low)
+        _int_at_least(self, "data", "max_train_episodes", 1, optional=True)
+        _int_at_least(self, "data", "action_start", 0, optional=True)
+        _require(_is_num(self.val_ratio) and 0 <= self.val_ratio < 1, "data.val_ratio", "must be in [0, 1)", self.val_ratio)
+        _require(self.path is None or isinstance(self.path, str), "data.path", "must be a string or null", self.path)
+        _require(self.n_obs_steps <= self.horizon, "data.n_obs_steps", f"must be <= data.horizon ({self.horizon})", self.n_obs_steps)
+        start = self.n_obs_steps - 1 if self.action_start is None else self.action_start
+        _require(start + self.n_action_steps <= self.horizon, "data.n_action_steps",
+                 f"must fit in the horizon after the first executed step {start} (at most {self.horizon - start})",
+                 self.n_action_steps)
+        _require(all(_is_int(i) for i in self.obs_index) and sorted(self.obs_index) == list(range(len(self.obs_index))),
+                 "data.obs_index", "must be a permutation of 0..n-1 (or empty)", self.obs_index)
+
     def resolved_path(self) -> Path:
         """The dataset path; a relative one is taken from the working directory, else from the repository root."""
         if not self.path:
@@ -59,6 +95,17 @@ class ModelConfig:
     cond_predict_scale: bool = True
     obs_as_global_cond: bool = True  # False: diffusion_policy's obs-inpainting variant (obs denoised beside actions)
 
+    def __post_init__(self) -> None:
+        for name, low in (("obs_dim", 1), ("action_dim", 1), ("kernel_size", 1), ("n_groups", 1),
+                          ("diffusion_step_embed_dim", 4)):
+            _int_at_least(self, "model", name, low)
+        _require(self.kernel_size % 2 == 1, "model.kernel_size", "must be odd (same-length convolutions)", self.kernel_size)
+        _require(self.diffusion_step_embed_dim % 2 == 0, "model.diffusion_step_embed_dim", "must be even", self.diffusion_step_embed_dim)
+        _require(len(self.down_dims) >= 1 and all(_is_int(d) and d >= 1 for d in self.down_dims), "model.down_dims",
+                 "must be a non-empty list of positive integers", self.down_dims)
+        bad = [d for d in self.down_dims if _is_int(d) and d % self.n_groups]
+        _require(not bad, "model.down_dims", f"must all be divisible by model.n_groups ({self.n_groups}) for GroupNorm", self.down_dims)
+
 
 @dataclass
 class NoiseConfig:
@@ -74,6 +121,23 @@ class NoiseConfig:
     prediction_type: str = "epsilon"
     num_inference_steps: int | None = None  # the policy's own step count for a full denoise (None: all train steps)
 
+    BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
+    VARIANCE_TYPES = ("fixed_small", "fixed_small_log", "fixed_large", "fixed_large_log")
+
+    def __post_init__(self) -> None:
+        _int_at_least(self, "noise", "num_train_timesteps", 1)
+        _require(_is_num(self.beta_start) and _is_num(self.beta_end) and 0 < self.beta_start < self.beta_end < 1,
+                 "noise.beta_start/beta_end", "must satisfy 0 < beta_start < beta_end < 1", (self.beta_start, self.beta_end))
+        _require(self.beta_schedule in self.BETA_SCHEDULES, "noise.beta_schedule", f"must be one of {self.BETA_SCHEDULES}", self.beta_schedule)
+        _require(self.variance_type in self.VARIANCE_TYPES, "noise.variance_type", f"must be one of {self.VARIANCE_TYPES}", self.variance_type)
+        _require(self.prediction_type == "epsilon", "noise.prediction_type",
+                 "must be 'epsilon' (rtidp trains and warm-starts epsilon-prediction networks)", self.prediction_type)
+        _require(_is_num(self.clip_sample_range) and self.clip_sample_range > 0, "noise.clip_sample_range", "must be > 0", self.clip_sample_range)
+        _int_at_least(self, "noise", "num_inference_steps", 1, optional=True)
+        if self.num_inference_steps is not None:
+            _require(self.num_inference_steps <= self.num_train_timesteps, "noise.num_inference_steps",
+                     f"must be <= noise.num_train_timesteps ({self.num_train_timesteps})", self.num_inference_steps)
+
 
 @dataclass
 class DiscreteConfig:
@@ -81,6 +145,12 @@ class DiscreteConfig:
 
     dims: tuple[int, ...] = ()
     scale_factor: float | None = None  # None: train on raw values (use the sampler's 'clip' if warm-starting)
+
+    def __post_init__(self) -> None:
+        _require(all(_is_int(d) for d in self.dims) and len(set(self.dims)) == len(self.dims), "discrete.dims",
+                 "must be distinct integers", self.dims)
+        _require(self.scale_factor is None or (_is_num(self.scale_factor) and self.scale_factor > 0),
+                 "discrete.scale_factor", "must be a positive number or null", self.scale_factor)
 
 
 @dataclass
@@ -103,6 +173,18 @@ class TrainConfig:
     seed: int = 42
     num_threads: int = 2
 
+    def __post_init__(self) -> None:
+        for name, low in (("batch_size", 1), ("warmup_steps", 0), ("max_steps", 1), ("val_every", 1), ("val_batches", 1),
+                          ("checkpoint_every", 1), ("snapshot_every", 0), ("seed", 0), ("num_threads", 1)):
+            _int_at_least(self, "train", name, low)
+        _require(_is_num(self.lr) and self.lr > 0, "train.lr", "must be a positive finite number", self.lr)
+        _require(_is_num(self.eps) and self.eps > 0, "train.eps", "must be a positive finite number", self.eps)
+        _require(_is_num(self.weight_decay) and self.weight_decay >= 0, "train.weight_decay", "must be >= 0", self.weight_decay)
+        _require(len(self.betas) == 2 and all(_is_num(b) and 0 <= b < 1 for b in self.betas), "train.betas",
+                 "must be two numbers in [0, 1)", self.betas)
+        _require(_is_num(self.ema_power) and self.ema_power > 0, "train.ema_power", "must be > 0", self.ema_power)
+        _require(_is_num(self.ema_max_decay) and 0 <= self.ema_max_decay < 1, "train.ema_max_decay", "must be in [0, 1)", self.ema_max_decay)
+
 
 @dataclass
 class PolicyConfig:
@@ -114,6 +196,17 @@ class PolicyConfig:
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     discrete: DiscreteConfig = field(default_factory=DiscreteConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+
+    def __post_init__(self) -> None:
+        _require(isinstance(self.task, str) and bool(self.task), "task", "must be a non-empty string", self.task)
+        levels = len(self.model.down_dims) - 1
+        _require(self.data.horizon % (2 ** levels) == 0, "data.horizon",
+                 f"must be divisible by {2 ** levels} (the U-Net halves it {levels} times for {len(self.model.down_dims)} down_dims)",
+                 self.data.horizon)
+        _require(all(-self.model.action_dim <= d < self.model.action_dim for d in self.discrete.dims), "discrete.dims",
+                 f"must index the {self.model.action_dim} action dims", self.discrete.dims)
+        _require(not self.data.obs_index or len(self.data.obs_index) == self.model.obs_dim, "data.obs_index",
+                 f"must reorder all model.obs_dim ({self.model.obs_dim}) columns", self.data.obs_index)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -171,7 +264,12 @@ def _from_dict(cls: type[T], d: Any, where: str) -> T:
                     raise ConfigError(f"{where}.{name}: expected an integer, got {value!r}")
                 value = int(value)
         kwargs[name] = value
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ConfigError as e:
+        raise ConfigError(f"{where.split('.')[0]}: {e}") from None
+    except TypeError as e:
+        raise ConfigError(f"{where}: {e}") from None
 
 
 def _has_default(f: dataclasses.Field) -> bool:  # type: ignore[type-arg]

@@ -56,10 +56,18 @@ class ReplayBuffer:
         return sorted(self.root["data"].array_keys())
 
     def get(self, key: str) -> np.ndarray:
-        """The whole array `data/<key>` in memory."""
+        """The whole array `data/<key>` in memory; a missing or unreadable chunk is an error, never zeros."""
         if key not in self.root["data"]:
             raise DatasetError(f"{self.path}: missing array 'data/{key}' (has {self.keys()})")
-        return np.asarray(self.root["data"][key][:])
+        arr = self.root["data"][key]
+        have, want = arr.nchunks_initialized, arr.nchunks
+        if have < want:
+            raise DatasetError(f"{self.path}: 'data/{key}' has {want - have} of its {want} chunks missing on disk "
+                               "(zarr would read them as zeros); re-copy the dataset")
+        try:
+            return np.asarray(arr[:])
+        except Exception as e:  # numcodecs/blosc raise several types for a damaged chunk
+            raise DatasetError(f"{self.path}: cannot decode 'data/{key}' (a corrupt chunk?): {type(e).__name__}: {e}") from e
 
     def episode(self, i: int, key: str) -> np.ndarray:
         if not 0 <= i < self.n_episodes:

@@ -93,9 +93,9 @@ def compare(
         res["latency"] = bench(policy, [row.spec], batches=(1,), backend=backend, n_calls=calls, warmup=5, obs=obs)[0]
         bar.update(1)
     bar.close()
-    dp = results[0]["latency"]["pred_ms_median"]
-    for res in results:
-        res["speedup_vs_dp"] = dp / res["latency"]["pred_ms_median"]
+    dp = next((r["latency"]["pred_ms_median"] for r, row in zip(results, rows) if row.name.startswith("DP")), None)
+    for res in results:  # no speed-up column without a DP row to measure it against
+        res["speedup_vs_dp"] = None if dp is None else dp / res["latency"]["pred_ms_median"]
     return results
 
 
@@ -114,7 +114,7 @@ def format_markdown(results: list[dict[str, Any]], header: str = "") -> str:
         lines.append(
             f"| {r['name']} |{policy} {s['n_action_steps']} | {s['score_mean']:.3f} ± {s['score_std']:.3f} | "
             f"{s['success_rate']:.2f} | {lat['nfe']:.0f} | {lat['pred_ms_median']:.2f} | "
-            f"{lat['pred_ms_p90']:.2f} | {r['speedup_vs_dp']:.1f}x |"
+            f"{lat['pred_ms_p90']:.2f} | {'-' if r['speedup_vs_dp'] is None else format(r['speedup_vs_dp'], '.1f') + 'x'} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -45,6 +45,25 @@ class EvalConfig:
     video_episodes: int = 2
     trust_pickle: bool = False  # diffusion_policy .ckpt: admit globals outside the allowlist
 
+    def __post_init__(self) -> None:
+        def positive(name: str, v: object, low: int = 1, optional: bool = False) -> None:
+            if optional and v is None:
+                return
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
+
+        positive("n_episodes (--episodes)", self.n_episodes)
+        positive("seed_start (--seed-start)", self.seed_start, 0)
+        positive("max_steps (--max-steps)", self.max_steps, optional=True)
+        positive("n_action_steps (--n-action-steps)", self.n_action_steps)
+        positive("workers (--workers)", self.workers)
+        positive("batch (--batch)", self.batch)
+        positive("warmup_calls", self.warmup_calls, 0)
+        positive("threads_per_worker (--threads)", self.threads_per_worker, optional=True)
+        positive("video_episodes (--video-episodes)", self.video_episodes, 0)
+        if self.start not in ("dp", "gym"):
+            raise ValueError(f"start must be 'dp' or 'gym', got {self.start!r}")
+
     def seeds(self) -> list[int]:
         return list(range(self.seed_start, self.seed_start + self.n_episodes))
 
@@ -148,14 +167,21 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(cfg: EvalConfig) -> None:
-    torch.set_num_threads(cfg.threads())
-    policy = load_policy_any(cfg.checkpoint, cfg.trust_pickle)
-    controller = RTIController.from_policy(policy, cfg.sampler, cfg.n_action_steps)
-    _WORKER.update(cfg=cfg, policy=policy, controller=controller, calls=0)
+    """Load the policy once per worker. A failure is kept and raised by the first task, so the pool ends with
+    the error instead of respawning workers that fail again."""
+    try:
+        torch.set_num_threads(cfg.threads())
+        policy = load_policy_any(cfg.checkpoint, cfg.trust_pickle)
+        controller = RTIController.from_policy(policy, cfg.sampler, cfg.n_action_steps)
+        _WORKER.update(cfg=cfg, policy=policy, controller=controller, calls=0, error=None)
+    except Exception as e:  # noqa: BLE001 - re-raised in _work
+        _WORKER.update(error=e)
 
 
 def _work(seeds: list[int]) -> ChunkResult:
     w = _WORKER
+    if w.get("error") is not None:
+        raise w["error"]
     res = run_group(w["policy"], w["controller"], seeds, w["cfg"], warm=w["calls"] > 0)
     w["calls"] += 1
     return res
@@ -168,6 +194,13 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
     if cfg.n_episodes < 1:
         raise ValueError("n_episodes must be >= 1")
     policy = load_policy_any(cfg.checkpoint, cfg.trust_pickle)  # validate before spawning workers
+    RTIController.from_policy(policy, cfg.sampler, cfg.n_action_steps)  # sampler and action slice valid for this policy
+    from rtidp.envs.registry import available_tasks
+
+    if policy.cfg.task not in available_tasks():
+        raise ValueError(f"no simulator for the policy's task {policy.cfg.task!r}; available: {available_tasks()}")
+    if cfg.start != "dp" and policy.cfg.task != "pusht_state":
+        raise ValueError(f"--start {cfg.start} applies to Push-T only; {policy.cfg.task} has one kind of start state")
     if cfg.max_steps is None:
         cfg = dataclasses.replace(cfg, max_steps=default_max_steps(policy.cfg.task))
     if cfg.video_dir and policy.cfg.task != "pusht_state":
@@ -179,6 +212,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
     t0 = time.perf_counter()
     if cfg.workers <= 1:
         _init_worker(cfg)
+        if _WORKER.get("error") is not None:
+            raise _WORKER["error"]
         for g in groups:
             results.append(_work(g))
             bar.update(len(g))

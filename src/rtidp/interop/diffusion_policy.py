@@ -18,7 +18,7 @@ import torch
 
 from rtidp.config import DataConfig, ModelConfig, NoiseConfig, PolicyConfig
 from rtidp.interop.safe_pickle import load_checkpoint, to_plain
-from rtidp.model.checkpoint import CheckpointError
+from rtidp.model.checkpoint import CheckpointError, check_normalizers
 from rtidp.model.policy import DiffusionPolicy
 
 LOWDIM_UNET = "DiffusionUnetLowdimPolicy"
@@ -153,6 +153,7 @@ def load_dp_checkpoint(path: str | Path, trust_pickle: bool = False, use_ema: bo
             if t.shape != getattr(norm, field).shape:
                 raise CheckpointError(f"{path}: normalizer {name}.{field} has shape {tuple(t.shape)}, expected {tuple(getattr(norm, field).shape)}")
             getattr(norm, field).copy_(t)
+    check_normalizers(policy, path)
     policy.eval()
     policy.info = {"source": "diffusion_policy", "path": str(path), "weights_from": which,  # type: ignore[attr-defined]
                    "policy_target": cfg["policy"]["_target_"], "dataset": cfg.get("task", {}).get("dataset", {}).get("zarr_path")}

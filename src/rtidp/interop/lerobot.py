@@ -21,7 +21,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file
 
 from rtidp.config import DataConfig, ModelConfig, NoiseConfig, PolicyConfig
-from rtidp.model.checkpoint import CheckpointError
+from rtidp.model.checkpoint import CheckpointError, check_normalizers
 from rtidp.model.policy import DiffusionPolicy
 
 STATE, ENV_STATE, ACTION = "observation.state", "observation.environment_state", "action"
@@ -189,6 +189,7 @@ def load_lerobot_policy(folder: str | Path, task: str | None = None) -> Diffusio
     a_scale, a_offset = _affine(ACTION, "ACTION", action_dim, stats, norm_map, legacy, folder)
     policy.action_normalizer.scale.copy_(a_scale)
     policy.action_normalizer.offset.copy_(a_offset)
+    check_normalizers(policy, folder)
     policy.eval()
     policy.info = {"source": "lerobot", "path": str(folder), "legacy_normalization": legacy,  # type: ignore[attr-defined]
                    "noise_scheduler_type": cfg.get("noise_scheduler_type", "DDPM"),

@@ -122,8 +122,22 @@ def policy_from_tensors(path: Path, tensors: dict[str, torch.Tensor], meta: dict
         found = group(tensors, name)
         _check_group(path, name, found, module.state_dict())
         module.load_state_dict(found)
+    check_normalizers(policy, path)
     policy.eval()
     return policy
+
+
+def check_normalizers(policy: DiffusionPolicy, path: str | Path) -> None:
+    """Refuse normalisers that would give NaN or inf actions (a zero or non-finite scale or offset)."""
+    for name in ("obs_normalizer", "action_normalizer"):
+        norm = getattr(policy, name)
+        for field in ("scale", "offset"):
+            t = getattr(norm, field)
+            if not torch.isfinite(t).all():
+                raise CheckpointError(f"{path}: {name}.{field} contains NaN or inf")
+        if (norm.scale == 0).any():
+            dims = torch.nonzero(norm.scale == 0).flatten().tolist()
+            raise CheckpointError(f"{path}: {name}.scale is 0 in dims {dims}: unnormalising would divide by zero")
 
 
 def load_policy(path: str | Path) -> DiffusionPolicy:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import re
 import time
 from pathlib import Path
 from typing import Any
@@ -29,6 +31,38 @@ from rtidp.model.checkpoint import (
 from rtidp.model.policy import DiffusionPolicy
 
 LOG_EVERY = 50
+RUN_FILES = ("latest.safetensors", "policy.safetensors", "log.jsonl")
+_TMP = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.tmp$")
+
+
+def existing_run_files(out: str | Path) -> list[str]:
+    """The files of a training run already in `out` (a new run there would overwrite them)."""
+    return [f for f in RUN_FILES if (Path(out) / f).exists()]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def clean_stale_tmp(out: Path) -> list[Path]:
+    """Remove temporary files of interrupted atomic saves (`.<name>.<pid>.tmp` of a dead process) under `out`."""
+    removed = []
+    for d in (out, out / "snapshots"):
+        if not d.is_dir():
+            continue
+        for f in d.iterdir():
+            m = _TMP.match(f.name)
+            stale = (m and int(m.group("pid")) != os.getpid() and not _alive(int(m.group("pid")))) or f.name == "loss.tmp.png"
+            if stale and f.is_file():
+                f.unlink()
+                removed.append(f)
+    return removed
 
 
 class Trainer:
@@ -158,8 +192,12 @@ class Trainer:
         tc = self.cfg.train
         stop = min(max_steps or tc.max_steps, tc.max_steps)
         self.out.mkdir(parents=True, exist_ok=True)
+        for f in clean_stale_tmp(self.out):
+            tqdm.write(f"removed {f} (left by an interrupted save)")
         self.cfg.save(self.out / "config.json")
         latest = self.out / "latest.safetensors"
+        if tc.snapshot_every and self.step and self.step % tc.snapshot_every == 0:
+            self.snapshot(only_if_missing=True)  # re-made if the run was killed while writing it
         bar = tqdm(total=stop, initial=self.step, desc="train", unit="step", disable=not progress, dynamic_ncols=True)
         window: list[float] = []
         last_val = next((e["val_loss"] for e in reversed(self.log) if "val_loss" in e), float("nan"))
@@ -189,12 +227,18 @@ class Trainer:
                 self.save(latest)
                 self.write_log()
             if tc.snapshot_every and self.step % tc.snapshot_every == 0:
-                save_policy(self.out / "snapshots" / f"step_{self.step:06d}.safetensors", self.policy,
-                            self.ema_weights(), step=self.step, wall_time_s=round(self.wall_time, 1))
+                self.snapshot()
         bar.close()
         save_policy(self.out / "policy.safetensors", self.policy, self.ema_weights(),
                     step=self.step, wall_time_s=round(self.wall_time, 1))
         return self.out / "policy.safetensors"
+
+    def snapshot(self, only_if_missing: bool = False) -> Path:
+        """The EMA policy at the current step, under out/snapshots/."""
+        path = self.out / "snapshots" / f"step_{self.step:06d}.safetensors"
+        if not (only_if_missing and path.exists()):
+            save_policy(path, self.policy, self.ema_weights(), step=self.step, wall_time_s=round(self.wall_time, 1))
+        return path
 
     def write_log(self) -> None:
         (self.out / "log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in self.log))
