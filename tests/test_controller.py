@@ -12,6 +12,8 @@ from rtidp.sampling.factory import SamplerSpec
 from rtidp.sampling.full import FullSampler
 from rtidp.sampling.rti import WarmStart
 
+pytestmark = pytest.mark.usefixtures("one_thread")  # tiny networks run fastest on one thread
+
 
 @pytest.fixture(scope="module")
 def policy():

@@ -22,6 +22,8 @@ from rtidp.model.checkpoint import CheckpointError, load_policy
 from rtidp.sampling.factory import SamplerSpec
 from rtidp.sampling.full import FullSampler
 
+pytestmark = pytest.mark.usefixtures("one_thread")  # tiny networks run fastest on one thread
+
 FIX = Path(__file__).parent / "fixtures" / "diffusion_policy"
 VARIANTS = ("global", "inpaint")
 

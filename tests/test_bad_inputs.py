@@ -1,0 +1,264 @@
+"""Bad input gets a clear one-line error before any work, nothing on disk changes, and nothing hangs.
+
+Each case is one a careful new user hit (issue 11's probe table) or one like it; CLI cases assert the exit
+status and the message, API cases the exception and its text.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import synthetic_dataset, tiny_config, tiny_policy
+from rtidp.cli import main
+from rtidp.config import ConfigError, PolicyConfig
+from rtidp.data.replay import DatasetError, ReplayBuffer
+from rtidp.evaluate.compare import format_markdown
+from rtidp.evaluate.rollout import EvalConfig, _init_worker, _work
+from rtidp.model.checkpoint import CheckpointError, atomic_save, load_policy, read_file, save_policy
+from rtidp.sampling.factory import SamplerSpec
+from rtidp.train.loop import Trainer
+
+ROOT = Path(__file__).resolve().parents[1]
+LIFT = ROOT / "checkpoints" / "lift.safetensors"
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory):
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.safetensors"
+    save_policy(path, tiny_policy())
+    return path
+
+
+def _run(capsys, *argv) -> tuple[int, str]:
+    t0 = time.perf_counter()
+    rc = main(list(map(str, argv)))
+    assert time.perf_counter() - t0 < 30, f"probe {argv} took over 30 s"
+    return rc, capsys.readouterr().err
+
+
+def _tree(path: Path) -> dict[str, str]:
+    """Every file under `path` with its content hash, to show nothing changed."""
+    return {str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--sampler", "rti", "--rti-steps", "1,2,0"], "strictly descending"),
+    (["--sampler", "rti", "--n-action-steps", "-1"], "n_action_steps"),
+    (["--n-action-steps", "0"], "n_action_steps"),
+    (["--sampler", "ddim", "--num-inference-steps", "0"], "num_inference_steps must be a positive integer"),
+    (["--sampler", "ddpm", "--rti-steps", "2,1,0"], "--rti-steps only apply to --sampler rti"),
+    (["--sampler", "ddim", "--clip-factor", "10"], "--clip-factor only apply to --sampler rti"),
+    (["--sampler", "rti", "--clip-factor", "-1"], "clip_factor must be a positive number"),
+    (["--sampler", "rti", "--rti-steps", "2,1,0", "--rti-steps-file", "x.json"], "not both"),
+    (["--episodes", "0"], "n_episodes"),
+    (["--batch", "0"], "batch"),
+    (["--workers", "0"], "workers"),
+    (["--max-steps", "0"], "max_steps"),
+    (["--threads", "0"], "threads"),
+    (["--sampler", "rti", "--n-action-steps", "16"], "does not fit in the horizon"),
+    (["--json", "/dev/null/out.json"], "--json /dev/null/out.json: /dev/null is not a directory"),
+    (["--video", "/dev/null"], "--video /dev/null exists and is not a directory"),
+])
+def test_eval_arguments_fail_before_work(capsys, tiny_ckpt, tmp_path, args, message):
+    rc, err = _run(capsys, "eval", "--checkpoint", tiny_ckpt, *args)
+    assert rc == 2 and message in err and "Traceback" not in err
+    assert err.count("\n") == 1
+
+
+def test_hangs_are_gone(tiny_ckpt):
+    """Both once looped for ever: a failing worker initialiser respawned, and n_action_steps -1 spun."""
+    for extra in (["--sampler", "rti", "--rti-steps", "1,2,0", "--workers", "2"], ["--n-action-steps", "-1"]):
+        p = subprocess.run([sys.executable, "-m", "rtidp.cli", "eval", "--checkpoint", str(tiny_ckpt), *extra],
+                           capture_output=True, text=True, timeout=60)
+        assert p.returncode == 2 and "error:" in p.stderr and "Traceback" not in p.stderr, p.stderr[-500:]
+
+
+def test_worker_pool_ends_with_the_initialiser_error(tmp_path):
+    cfg = EvalConfig(checkpoint=str(tmp_path / "gone.safetensors"), n_episodes=2, workers=2, batch=1)
+    _init_worker(cfg)
+    with pytest.raises(CheckpointError, match="not found"):
+        _work([1])
+    ctx = mp.get_context("spawn")
+    t0 = time.perf_counter()
+    with ctx.Pool(2, initializer=_init_worker, initargs=(cfg,)) as pool:
+        with pytest.raises(CheckpointError, match="not found"):
+            list(pool.imap_unordered(_work, [[1], [2]]))
+    assert time.perf_counter() - t0 < 60
+
+
+@pytest.mark.skipif(not LIFT.is_file(), reason="bundled Lift checkpoint missing")
+def test_push_t_only_options_refused_for_lift(capsys):
+    rc, err = _run(capsys, "eval", "--checkpoint", LIFT, "--start", "gym", "--episodes", "1")
+    assert rc == 2 and "--start gym applies to Push-T only" in err
+
+
+def _config_file(tmp_path, edit) -> Path:
+    d = tiny_config().to_dict()
+    edit(d)
+    p = tmp_path / "cfg.json"
+    p.write_text(json.dumps(d))
+    return p
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: d["train"].update(max_steps=0), "train.max_steps must be an integer >= 1"),
+    (lambda d: d["train"].update(max_steps=-5), "train.max_steps"),
+    (lambda d: d["train"].update(batch_size=0), "train.batch_size"),
+    (lambda d: d["train"].update(checkpoint_every=0), "train.checkpoint_every"),
+    (lambda d: d["train"].update(lr=float("nan")), "train.lr must be a positive finite number"),
+    (lambda d: d["data"].update(n_obs_steps=0), "data.n_obs_steps"),
+    (lambda d: d["data"].update(val_ratio=1.0), "data.val_ratio must be in [0, 1)"),
+    (lambda d: d["data"].update(val_ratio=-0.1), "data.val_ratio"),
+    (lambda d: d["data"].update(horizon=9), "data.horizon must be divisible by 2"),
+    (lambda d: d["model"].update(n_groups=7), "divisible by model.n_groups (7)"),
+    (lambda d: d["noise"].update(prediction_type="v"), "noise.prediction_type must be 'epsilon'"),
+    (lambda d: d["noise"].update(beta_schedule="cosine-ish"), "noise.beta_schedule"),
+    (lambda d: d["data"].update(max_train_episodes="all"), "data.max_train_episodes"),
+    (lambda d: d["discrete"].update(dims=[5]), "discrete.dims must index the 2 action dims"),
+])
+def test_train_configs_are_checked_when_loaded(capsys, tmp_path, edit, message):
+    cfg = _config_file(tmp_path, edit)
+    with pytest.raises(ConfigError, match=message.replace("(", "\\(").replace(")", "\\)").replace("[", "\\[")):
+        PolicyConfig.load(cfg)
+    rc, err = _run(capsys, "train", "--config", cfg, "--out", tmp_path / "run")
+    assert rc == 2 and message in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_train_refuses_to_overwrite_a_run(capsys, tmp_path):
+    run = tmp_path / "run"
+    tr = Trainer(tiny_config(max_steps=10, checkpoint_every=5), run, data=synthetic_dataset(n_episodes=2))
+    tr.run(progress=False)
+    before = _tree(run)
+    cfg = _config_file(tmp_path, lambda d: None)
+    rc, err = _run(capsys, "train", "--config", cfg, "--out", run)
+    assert rc == 2 and "already holds a run" in err and "--overwrite" in err
+    assert _tree(run) == before
+    rc, err = _run(capsys, "train", "--config", cfg, "--out", run, "--resume", run / "nope.safetensors")
+    assert rc == 2 and "not found" in err and _tree(run) == before
+    rc, err = _run(capsys, "train", "--config", cfg, "--out", run, "--max-steps", "0")
+    assert rc == 2 and "--max-steps must be >= 1" in err
+
+
+def test_interrupted_saves_are_cleaned_and_the_snapshot_remade(tmp_path):
+    data = synthetic_dataset(n_episodes=2)
+    cfg = tiny_config(max_steps=20, checkpoint_every=10, snapshot_every=10)
+    tr = Trainer(cfg, tmp_path, data=data)
+    tr.run(max_steps=10, progress=False)
+    snap = tmp_path / "snapshots" / "step_000010.safetensors"
+    snap.unlink()  # as if killed while writing it: only a temporary file is left
+    dead = 2 ** 22 + 12345
+    stale = [tmp_path / f".latest.safetensors.{dead}.tmp", tmp_path / "snapshots" / f".step_000010.safetensors.{dead}.tmp"]
+    for s in stale:
+        s.write_bytes(b"partial")
+    again = Trainer(cfg, tmp_path, data=data)
+    again.load(tmp_path / "latest.safetensors")
+    again.run(progress=False)
+    assert snap.is_file() and load_policy(snap).info["step"] == 10
+    assert not any(s.exists() for s in stale)
+
+
+def test_kill_minus_9_during_training_then_resume_is_exact(tmp_path, pusht_zarr):
+    """A real `rtidp train` process killed with SIGKILL, resumed, ends bit-identical to an uninterrupted run."""
+    cfg = _config_file(tmp_path, lambda d: d["train"].update(max_steps=400, checkpoint_every=5, snapshot_every=0,
+                                                               val_every=5, batch_size=8))
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+    def train(out, *extra):
+        return [sys.executable, "-m", "rtidp.cli", "train", "--config", str(cfg), "--out", str(out), *map(str, extra)]
+
+    subprocess.run(train(tmp_path / "a", "--max-steps", 30), check=True, capture_output=True, env=env, timeout=300)
+    b = tmp_path / "b"
+    p = subprocess.Popen(train(b), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    t0 = time.perf_counter()
+    while not (b / "latest.safetensors").exists() and time.perf_counter() - t0 < 240 and p.poll() is None:
+        time.sleep(0.05)
+    p.send_signal(signal.SIGKILL)
+    p.wait(timeout=30)
+    step = read_file(b / "latest.safetensors")[1]["step"]
+    assert 5 <= step < 30
+    subprocess.run(train(b, "--resume", b / "latest.safetensors", "--max-steps", 30), check=True, capture_output=True,
+                   env=env, timeout=300)
+    ta, _ = read_file(tmp_path / "a" / "policy.safetensors")
+    tb, _ = read_file(b / "policy.safetensors")
+    assert ta.keys() == tb.keys() and all(torch.equal(ta[k], tb[k]) for k in ta)
+
+
+def _bad_meta_checkpoint(tmp_path, tiny_ckpt, edit):
+    tensors, meta = read_file(tiny_ckpt)
+    edit(meta, tensors)
+    out = tmp_path / "bad.safetensors"
+    atomic_save(tensors, meta, out)
+    return out
+
+
+def test_checkpoints_with_bad_contents_are_named(tmp_path, tiny_ckpt):
+    bogus = _bad_meta_checkpoint(tmp_path, tiny_ckpt, lambda m, t: m["config"]["noise"].update(beta_schedule="bogus"))
+    with pytest.raises(CheckpointError, match="noise.beta_schedule"):
+        load_policy(bogus)
+    zero = _bad_meta_checkpoint(tmp_path, tiny_ckpt, lambda m, t: t["action_normalizer/scale"].zero_())
+    with pytest.raises(CheckpointError, match="action_normalizer.scale is 0 in dims \\[0, 1\\]"):
+        load_policy(zero)
+
+
+def _tiny_zarr(path: Path) -> Path:
+    import zarr
+
+    root = zarr.open(str(path), mode="w")
+    root.create_dataset("data/action", data=np.arange(40, dtype=np.float32).reshape(20, 2), chunks=(5, 2))
+    root.create_dataset("meta/episode_ends", data=np.array([10, 20]))
+    return path
+
+
+def test_missing_or_corrupt_zarr_chunks_are_errors_not_zeros(tmp_path):
+    z = _tiny_zarr(tmp_path / "buf.zarr")
+    assert ReplayBuffer(z).get("action")[7, 1] == 15
+    (z / "data" / "action" / "1.0").unlink()
+    with pytest.raises(DatasetError, match="1 of its 4 chunks missing"):
+        ReplayBuffer(z).get("action")
+    z2 = _tiny_zarr(tmp_path / "buf2.zarr")
+    (z2 / "data" / "action" / "2.0").write_bytes(b"\x00garbage")
+    with pytest.raises(DatasetError, match="cannot decode 'data/action'"):
+        ReplayBuffer(z2).get("action")
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["bench", "--backend", "foo"], "--backend foo unknown"),
+    (["bench", "--batch", "0"], "--batch sizes must be >= 1"),
+    (["bench", "--calls", "0"], "--calls must be >= 1"),
+    (["tune-k", "--tolerance", "0"], "--tolerance must be a positive number"),
+    (["tune-k", "--pairs", "0"], "--pairs must be >= 1"),
+    (["tune-k", "--out", "/dev/null/steps.json"], "/dev/null is not a directory"),
+    (["compare", "--episodes", "0"], "n_episodes"),
+    (["demos", "lift_lowdim", "--out", "/dev/null/x.hdf5"], "/dev/null is not a directory"),
+    (["demos", "lift_lowdim", "--out", "x.hdf5", "--episodes", "0"], "--episodes must be >= 1"),
+    (["import", "missing.ckpt", "--out", "x.safetensors"], "not found"),
+])
+def test_other_commands_check_arguments_first(capsys, tmp_path, monkeypatch, argv, message):
+    monkeypatch.chdir(tmp_path)
+    rc, err = _run(capsys, *argv)
+    assert rc == 2 and message in err and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_sampler_specs_validate_and_compare_without_dp_row():
+    with pytest.raises(ValueError, match="unknown sampler"):
+        SamplerSpec("ddpn")
+    with pytest.raises(ValueError, match="guess"):
+        SamplerSpec("rti", guess="noisy")
+    lat = {"nfe": 3.0, "pred_ms_median": 20.0, "pred_ms_p90": 25.0}
+    score = {"n_action_steps": 1, "score_mean": 0.5, "score_std": 0.1, "success_rate": 0.2}
+    table = format_markdown([{"name": "RTI [2,1,0]", "checkpoint": "x", "score": score, "latency": lat, "speedup_vs_dp": None}])
+    assert table.rstrip().endswith("| - |")
