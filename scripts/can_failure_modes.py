@@ -90,7 +90,7 @@ def run(args: argparse.Namespace, seeds: list[int]) -> list[dict]:
     cfg = EvalConfig(checkpoint=args.checkpoint, sampler=spec, n_episodes=len(seeds), seed_start=seeds[0],
                      max_steps=args.max_steps, n_action_steps=args.n_action_steps)
     trace = CanTrace(len(seeds))
-    res = run_group(policy, controller, seeds, cfg, warm=True, observer=trace)
+    res = run_group(policy, controller, seeds, cfg, latency_warmed_up=True, observer=trace)
     out = []
     for i, e in enumerate(res.episodes):
         g = np.sign(np.asarray(trace.grip[i]))

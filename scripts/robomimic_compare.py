@@ -43,8 +43,8 @@ def success(checkpoint: str, spec: SamplerSpec, n_action: int, episodes: int, se
                      n_action_steps=n_action, workers=workers, batch=group_per_worker(episodes, workers), max_steps=max_steps)
     s = evaluate(cfg, progress=False)
     r = {"sampler": spec.label, "spec": spec.to_dict(), "checkpoint": checkpoint, "n_action_steps": n_action,
-         "success_rate": s["success_rate"], "nfe": s["nfe_per_prediction"], "wall_s": s["eval_wall_time_s"],
-         "mean_steps": sum(e["steps"] for e in s["episodes"]) / len(s["episodes"])}
+         "success_rate": s.success_rate, "nfe": s.nfe_per_prediction, "wall_s": s.eval_wall_time_s,
+         "mean_steps": sum(e["steps"] for e in s.episodes) / len(s.episodes)}
     if cache is not None:
         cache.put(key, r)
     return r

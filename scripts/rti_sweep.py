@@ -48,9 +48,9 @@ def main() -> None:
         cfg = EvalConfig(checkpoint=args.checkpoint, sampler=spec, n_episodes=args.episodes, seed_start=args.seed_start,
                          n_action_steps=n_act, workers=args.workers, batch=group_per_worker(args.episodes, args.workers))
         s = evaluate(cfg, progress=False)
-        rows.append({"name": name, "n_action_steps": n_act, "spec": spec.to_dict(), "score_mean": s["score_mean"],
-                     "score_std": s["score_std"], "success_rate": s["success_rate"],
-                     "scores": [e["score"] for e in s["episodes"]], "wall_s": s["eval_wall_time_s"]})
+        rows.append({"name": name, "n_action_steps": n_act, "spec": spec.to_dict(), "score_mean": s.score_mean,
+                     "score_std": s.score_std, "success_rate": s.success_rate,
+                     "scores": [e["score"] for e in s.episodes], "wall_s": s.eval_wall_time_s})
         tqdm.write(f"{name:45s} score {s['score_mean']:.3f} +- {s['score_std']:.3f}  success {s['success_rate']:.2f}")
     out = Path(f"{args.out}_{args.seed_start}")
     out.parent.mkdir(parents=True, exist_ok=True)

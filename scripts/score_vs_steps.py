@@ -37,8 +37,8 @@ def main() -> None:
                          seed_start=args.seed_start, workers=args.workers,
                          batch=group_per_worker(args.episodes, args.workers))
         s = evaluate(cfg, progress=True)
-        rows.append({"step": step, "checkpoint": ck.name, "score_mean": s["score_mean"], "score_std": s["score_std"],
-                     "success_rate": s["success_rate"], "n_episodes": s["n_episodes"]})
+        rows.append({"step": step, "checkpoint": ck.name, "score_mean": s.score_mean, "score_std": s.score_std,
+                     "success_rate": s.success_rate, "n_episodes": s.n_episodes})
         print(json.dumps(rows[-1]))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

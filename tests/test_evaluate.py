@@ -21,19 +21,19 @@ def test_two_episode_evaluation_end_to_end(tmp_path):
     cfg = EvalConfig(checkpoint=str(_policy_file(tmp_path)), sampler=SamplerSpec("ddim", 3), n_episodes=2,
                      max_steps=20, workers=1, threads_per_worker=1, warmup_calls=1, video_dir=str(tmp_path / "vid"), video_episodes=1)
     s = evaluate(cfg, progress=False)
-    assert s["n_episodes"] == 2 and [e["seed"] for e in s["episodes"]] == [100000, 100001]
-    assert all(e["steps"] == 20 or e["success"] for e in s["episodes"])
-    assert 0.0 <= s["score_mean"] <= 1.0
-    assert s["nfe_per_prediction"] == 3.0
+    assert s.n_episodes == 2 and [e["seed"] for e in s.episodes] == [100000, 100001]
+    assert all(e["steps"] == 20 or e["success"] for e in s.episodes)
+    assert 0.0 <= s.score_mean <= 1.0
+    assert s.nfe_per_prediction == 3.0
     # 20 steps at 8 actions per call = 3 calls per episode; the first call in the worker is warm-up
-    assert s["n_timed_predictions"] == 5
-    assert s["latency_ms_median"] > 0
+    assert s.n_timed_predictions == 5
+    assert s.latency_ms_median > 0
     assert (tmp_path / "vid" / "episode_100000.gif").stat().st_size > 1000
     # same seeds, same sampler noise, same thread count: reproducible, also across worker processes
     s2 = evaluate(EvalConfig(checkpoint=cfg.checkpoint, sampler=cfg.sampler, n_episodes=2, max_steps=20,
                              workers=2, threads_per_worker=1), progress=False)
     # (to rounding: a worker process and the test process may pick different CPU kernels)
-    assert [e["score"] for e in s2["episodes"]] == pytest.approx([e["score"] for e in s["episodes"]], rel=1e-9, abs=1e-12)
+    assert [e["score"] for e in s2.episodes] == pytest.approx([e["score"] for e in s.episodes], rel=1e-9, abs=1e-12)
 
 
 def test_cli_eval_writes_json(tmp_path, capsys):

@@ -85,9 +85,9 @@ def test_one_episode_lift_evaluation_end_to_end(tmp_path, one_thread):
     spec = SamplerSpec("rti", rti_steps=(3, 2, 1, 0), clip_factor=10.0, first_kind="ddim", num_inference_steps=5)
     s = evaluate(EvalConfig(checkpoint=str(tmp_path / "p.safetensors"), sampler=spec, n_episodes=1, max_steps=15,
                             n_action_steps=1, workers=1, warmup_calls=1), progress=False)
-    assert s["n_episodes"] == 1 and s["episodes"][0]["steps"] == 15 and s["max_steps"] == 15
-    assert s["discrete_strategy"] == "clip" and s["nfe_per_prediction"] == 4
-    assert s["success_rate"] in (0.0, 1.0)
+    assert s.n_episodes == 1 and s.episodes[0]["steps"] == 15 and s.max_steps == 15
+    assert s.discrete_strategy == "clip" and s.nfe_per_prediction == 4
+    assert s.success_rate in (0.0, 1.0)
 
 
 def test_can_failure_modes_script_runs_and_summarises(tmp_path, one_thread):

@@ -132,7 +132,7 @@ def test_consecutive_pairs_skip_padding_and_episode_edges() -> None:
 
 
 def result(steps: list[int]) -> TuneResult:
-    row = KRow(k=steps[0], lipschitz_max=1.0, lipschitz_mean=0.5, c=1.1, C=1.2, map_factor=0.9, map_cum=0.8,
+    row = KRow(k=steps[0], lipschitz_max=1.0, lipschitz_mean=0.5, step_factor=1.1, cumulative_factor=1.2, map_factor=0.9, map_cum=0.8,
                deviation=0.1, norm_deviation=0.7, start_gap=0.1, bound_error=0.12, local_error=0.08,
                empirical_error=float("nan"))
     return TuneResult(steps, 1.0, "deviation", True, 0.05, 8, 100, [row])
@@ -179,8 +179,8 @@ def test_tune_k_runs_on_a_tiny_policy(tmp_path) -> None:
     assert res.n_pairs == 4 and res.noise_floor > 0 and res.num_train_timesteps == 10
     for r in res.table:
         assert all(math.isfinite(v) for v in dataclasses.astuple(r))
-        assert r.c >= 1 and r.bound_error >= r.start_gap
-    assert [r.C for r in res.table] == sorted(r.C for r in res.table)
+        assert r.step_factor >= 1 and r.bound_error >= r.start_gap
+    assert [r.cumulative_factor for r in res.table] == sorted(r.cumulative_factor for r in res.table)
     assert "*" in format_table(res)
     save_steps(res, tmp_path / "k.json")
     assert load_steps(tmp_path / "k.json") == res.rti_steps

@@ -181,7 +181,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     print(format_summary(summary))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")
+        Path(args.json).write_text(json.dumps(summary.to_json(), indent=2) + "\n")
         print(f"wrote {args.json}")
     return 0
 

@@ -83,16 +83,17 @@ class RTIController:
         if isinstance(schedule, DDIMScheduler) and first_kind is None:
             first_kind = "ddim"
             first_steps = first_steps or schedule.num_inference_steps
-        first = FullSampler(schedule, first_kind or "ddpm", first_steps)
+        full = FullSampler(schedule, first_kind or "ddpm", first_steps)
         warm = None if steps is None else WarmStart(schedule, steps, guess, step_kind, discrete_dims, clip_factor)
-        self._setup(eps, first, warm, n_obs_steps, horizon, action_dim, n_action_steps, obs_to_cond,
+        self._setup(eps, full, warm, n_obs_steps, horizon, action_dim, n_action_steps, obs_to_cond,
                     chunk_to_action, action_start, obs_dim, generator)
 
-    def _setup(self, eps: EpsFn, first: FullSampler, warm: WarmStart | None, n_obs_steps: int, horizon: int,
+    def _setup(self, eps: EpsFn, full: FullSampler, warm: WarmStart | None, n_obs_steps: int, horizon: int,
                action_dim: int, n_action_steps: int, obs_to_cond: Callable | None, chunk_to_action: Callable | None,
                action_start: int | None, obs_dim: int | None, generator: torch.Generator | None) -> None:
         self.eps = eps
-        self.first, self.warm = first, warm
+        self.full = full  # the full denoise: an episode's first prediction, or every one without warm start
+        self.warm = warm
         self.n_obs_steps = _positive_int("n_obs_steps", n_obs_steps)
         self.horizon = _positive_int("horizon", horizon)
         self.action_dim = _positive_int("action_dim", action_dim)
@@ -141,21 +142,21 @@ class RTIController:
     def reset(self, mask: torch.Tensor | np.ndarray | Sequence[bool] | None = None) -> None:
         """Start new episodes: all environments (mask None; the batch size may then change) or those where
         `mask` (B,) is True. Their next observation fills the window and their next prediction is a full denoise."""
-        if mask is None or self.qpos is None:
+        if mask is None or self.queue_pos is None:
             if mask is not None:
                 self._mask(mask)  # validated even when nothing was predicted yet
             self.window.reset()
             self.prev: torch.Tensor | None = None  # (B, T, A) last normalised chunk
             self.has_prev: torch.Tensor | None = None  # (B,) bool: prev holds this env's chunk
             self.queue: torch.Tensor | None = None  # (B, n_action_steps, A) executable actions
-            self.qpos: torch.Tensor | None = None  # (B,) next queued action (n_action_steps: empty)
+            self.queue_pos: torch.Tensor | None = None  # (B,) next queued action (n_action_steps: empty)
             self.last_predicted: torch.Tensor | None = None  # (B,) bool: who predicted in the last call
             self.last_chunk: torch.Tensor | None = None
             self.last_nfe = 0.0  # network evaluations per predicting env in the last call
             return
         m = self._mask(mask)
         self.window.reset(m)
-        self.qpos = torch.where(m, self.n_action_steps, self.qpos)
+        self.queue_pos = torch.where(m, self.n_action_steps, self.queue_pos)
         if self.has_prev is not None:
             self.has_prev = self.has_prev & ~m
 
@@ -189,15 +190,15 @@ class RTIController:
         o, single = self._obs(obs)
         window = self.window.push(o)
         self._ensure_state(o)
-        need = self.qpos >= self.n_action_steps  # type: ignore[operator]
+        need = self.queue_pos >= self.n_action_steps  # type: ignore[operator]
         if bool(need.any()):
             self._predict(window, need)
         else:
             self.last_predicted = need
             self.last_nfe = 0.0
         rows = torch.arange(o.shape[0], device=o.device)
-        action = self.queue[rows, self.qpos]  # type: ignore[index]
-        self.qpos = self.qpos + 1  # type: ignore[operator]
+        action = self.queue[rows, self.queue_pos]  # type: ignore[index]
+        self.queue_pos = self.queue_pos + 1  # type: ignore[operator]
         return action[0] if single else action
 
     def select_chunk(self, obs: Any) -> torch.Tensor:
@@ -218,16 +219,16 @@ class RTIController:
             raise ValueError("observation window contains NaN or inf")
         self._ensure_state(window[:, -1])
         self._predict(window, torch.ones(window.shape[0], dtype=torch.bool, device=window.device))
-        self.qpos = torch.full_like(self.qpos, self.n_action_steps)  # type: ignore[arg-type]
+        self.queue_pos = torch.full_like(self.queue_pos, self.n_action_steps)  # type: ignore[arg-type]
         return self.queue  # type: ignore[return-value]
 
     def _ensure_state(self, o: torch.Tensor) -> None:
-        if self.qpos is not None and self.qpos.shape[0] != o.shape[0]:
+        if self.queue_pos is not None and self.queue_pos.shape[0] != o.shape[0]:
             raise ValueError(f"observation batch of {o.shape[0]} environments but the controller holds "
-                             f"{self.qpos.shape[0]}; call reset() without a mask to start a new batch")
-        if self.qpos is None:
+                             f"{self.queue_pos.shape[0]}; call reset() without a mask to start a new batch")
+        if self.queue_pos is None:
             B = o.shape[0]
-            self.qpos = torch.full((B,), self.n_action_steps, dtype=torch.long, device=o.device)
+            self.queue_pos = torch.full((B,), self.n_action_steps, dtype=torch.long, device=o.device)
             self.has_prev = torch.zeros(B, dtype=torch.bool, device=o.device)
 
     def _predict(self, window: torch.Tensor, need: torch.Tensor) -> None:
@@ -241,21 +242,21 @@ class RTIController:
         warm = torch.zeros(n, dtype=torch.bool, device=need.device)
         if self.warm is not None and self.prev is not None:
             warm = self.has_prev if everyone else self.has_prev[idx]  # type: ignore[index]
-        executed = self.qpos if everyone else self.qpos[idx]  # type: ignore[index]
+        executed = self.queue_pos if everyone else self.queue_pos[idx]  # type: ignore[index]
         g = self.generator
         if bool(warm.all()):
             prev = self.prev if everyone else self.prev[idx]  # type: ignore[index]
             out = self.warm(self.eps, prev, executed, cond, g)  # type: ignore[misc]
         elif not bool(warm.any()):
-            out = self.first.sample(self.eps, cond, shape, g)
+            out = self.full.sample(self.eps, cond, shape, g)
         else:
             out = torch.empty(shape, dtype=cond.dtype, device=cond.device)
             w = torch.nonzero(warm).flatten()
             f = torch.nonzero(~warm).flatten()
             out[w] = self.warm(self.eps, self.prev[idx[w]], executed[w], cond[w], g)  # type: ignore[index, misc]
-            out[f] = self.first.sample(self.eps, cond[f], (len(f), *shape[1:]), g)
+            out[f] = self.full.sample(self.eps, cond[f], (len(f), *shape[1:]), g)
         n_warm = int(warm.sum())
-        self.last_nfe = (n_warm * (self.warm.nfe if self.warm else 0) + (n - n_warm) * self.first.nfe) / n
+        self.last_nfe = (n_warm * (self.warm.nfe if self.warm else 0) + (n - n_warm) * self.full.nfe) / n
         chunk = self.chunk_to_action(out)
         if not torch.isfinite(chunk).all():
             raise FloatingPointError(
@@ -275,11 +276,11 @@ class RTIController:
             self.queue = torch.zeros((need.shape[0], *acts.shape[1:]), dtype=acts.dtype, device=acts.device)
         if everyone:
             self.queue = acts
-            self.qpos = torch.zeros_like(self.qpos)  # type: ignore[arg-type]
+            self.queue_pos = torch.zeros_like(self.queue_pos)  # type: ignore[arg-type]
         else:
             self.queue = self.queue.clone()
             self.queue[idx] = acts
-            self.qpos = self.qpos.clone()  # type: ignore[union-attr]
-            self.qpos[idx] = 0
+            self.queue_pos = self.queue_pos.clone()  # type: ignore[union-attr]
+            self.queue_pos[idx] = 0
         self.last_chunk = chunk
         self.last_predicted = need

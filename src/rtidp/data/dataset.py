@@ -8,10 +8,10 @@ import numpy as np
 import torch
 
 from rtidp.config import PolicyConfig
-from rtidp.envs.robosuite_lowdim import OBS_KEYS, TASKS as ROBOMIMIC_TASKS
 from rtidp.data.replay import DatasetError, ReplayBuffer, pusht_lowdim_obs
 from rtidp.data.robomimic_hdf5 import LowdimDemos, read_lowdim
 from rtidp.data.windows import downsample_mask, val_mask, window_indices
+from rtidp.tasks import OBS_KEYS, TASKS as ROBOMIMIC_TASKS
 
 
 @dataclass

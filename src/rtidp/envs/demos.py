@@ -19,7 +19,7 @@ from rtidp.data.robomimic_hdf5 import Demo, write_demos
 from rtidp.envs.robosuite_lowdim import env_args_json, resolve_env_kwargs, task_spec
 
 STYLE_SEED_OFFSET = 1_000_000
-CHUNK = 8  # seeds per work item
+SEEDS_PER_TASK = 8  # seeds a worker tries per work item
 
 
 @dataclass
@@ -91,7 +91,7 @@ def collect(task: str, n_episodes: int, seed_start: int = 0, workers: int = 2, m
     if n_episodes < 1:
         raise ValueError("n_episodes must be >= 1")
     max_attempts = max_attempts or 3 * n_episodes + 10
-    chunks = [list(range(s, min(s + CHUNK, seed_start + max_attempts))) for s in range(seed_start, seed_start + max_attempts, CHUNK)]
+    seed_groups = [list(range(s, min(s + SEEDS_PER_TASK, seed_start + max_attempts))) for s in range(seed_start, seed_start + max_attempts, SEEDS_PER_TASK)]
     kept: list[Demo] = []
     attempted, lengths = 0, []
     t0 = time.perf_counter()
@@ -112,12 +112,12 @@ def collect(task: str, n_episodes: int, seed_start: int = 0, workers: int = 2, m
 
     if workers <= 1:
         _init(task)
-        for c in chunks:
+        for c in seed_groups:
             if take(_work(c)):
                 break
     else:
         with mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(task,)) as pool:
-            for res in pool.imap(_work, chunks):  # ordered: the kept demos don't depend on timing
+            for res in pool.imap(_work, seed_groups):  # ordered: the kept demos don't depend on timing
                 if take(res):
                     pool.terminate()
                     break

@@ -4,22 +4,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-PUSHT_MAX_STEPS = 300
-
-
-def available_tasks() -> list[str]:
-    from rtidp.envs.robosuite_lowdim import TASKS
-
-    return ["pusht_state", *TASKS]
-
-
-def default_max_steps(task: str) -> int:
-    """Diffusion Policy's episode cap for the task."""
-    if task == "pusht_state":
-        return PUSHT_MAX_STEPS
-    from rtidp.envs.robosuite_lowdim import task_spec
-
-    return task_spec(task).max_steps
+from rtidp.tasks import PUSHT_MAX_STEPS, available_tasks, default_max_steps  # noqa: F401 (re-exported)
 
 
 def make_env(task: str, start: str = "dp", max_episode_steps: int | None = None) -> gym.Env:

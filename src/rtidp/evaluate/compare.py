@@ -80,7 +80,7 @@ def compare(
                          max_steps=max_steps)
         summary = evaluate(cfg, progress=False)
         bar.update(n_episodes)
-        results.append({"name": row.name, "checkpoint": cfg.checkpoint, "score": summary})
+        results.append({"name": row.name, "checkpoint": cfg.checkpoint, "score": summary.to_json()})
     torch.set_num_threads(threads)
     loaded: dict[str, tuple[Any, torch.Tensor]] = {}
     for res, row in zip(results, rows):

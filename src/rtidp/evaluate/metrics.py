@@ -8,8 +8,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from rtidp.evaluate.results import EpisodeGroup, EvalSummary
+
 if TYPE_CHECKING:
-    from rtidp.evaluate.rollout import ChunkResult, EvalConfig
+    from rtidp.evaluate.rollout import EvalConfig
 
 
 def latency_stats(latencies_s: list[float]) -> dict[str, float | None]:
@@ -23,12 +25,12 @@ def latency_stats(latencies_s: list[float]) -> dict[str, float | None]:
     }
 
 
-def summarise(cfg: "EvalConfig", results: list["ChunkResult"], discrete_strategy: str = "none") -> dict[str, Any]:
+def summarise(cfg: "EvalConfig", results: list[EpisodeGroup], discrete_strategy: str = "none") -> EvalSummary:
     episodes = sorted((e for r in results for e in r.episodes), key=lambda e: e.seed)
     scores = np.array([e.score for e in episodes])
     lat = [x for r in results for x in r.latencies_s]
     nfe = [x for r in results for x in r.nfes]
-    return {
+    return EvalSummary(**{
         "sampler": cfg.sampler.label,
         "sampler_spec": cfg.sampler.to_dict(),
         "rti_steps": list(cfg.sampler.rti_steps) if cfg.sampler.kind == "rti" else None,
@@ -52,12 +54,13 @@ def summarise(cfg: "EvalConfig", results: list["ChunkResult"], discrete_strategy
         "threads_per_worker": cfg.threads(),
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
         "torch": torch.__version__,
-        "episodes": [e.__dict__ for e in episodes],
-    }
+        "episodes": [dict(e.__dict__) for e in episodes],
+    })
 
 
-def format_summary(s: dict[str, Any]) -> str:
+def format_summary(summary: EvalSummary) -> str:
     """A small fixed-width table of the headline figures."""
+    s = summary.to_json()
     rows = [
         ("sampler", s["sampler"]),
         ("episodes", f"{s['n_episodes']} (seeds {s['seed_start']}..{s['seed_start'] + s['n_episodes'] - 1}, {s['start']} starts)"),

@@ -21,6 +21,8 @@ from tqdm import tqdm
 
 from rtidp.control.controller import RTIController
 from rtidp.envs.registry import default_max_steps, make_env
+from rtidp.evaluate.metrics import summarise
+from rtidp.evaluate.results import EpisodeGroup, EpisodeResult, EvalSummary
 from rtidp.interop import load_policy_any
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.sampling.factory import SamplerSpec
@@ -76,24 +78,6 @@ def group_per_worker(n_episodes: int, workers: int) -> int:
     return max(1, -(-n_episodes // max(1, workers)))
 
 
-@dataclass
-class EpisodeResult:
-    seed: int
-    score: float
-    success: bool
-    steps: int
-
-
-@dataclass
-class ChunkResult:
-    """What a worker sends back for one group of episodes."""
-
-    episodes: list[EpisodeResult]
-    latencies_s: list[float]
-    nfes: list[float]
-    batch: int
-
-
 class EpisodeObserver(Protocol):
     """Watches the episodes of run_group, for diagnostics beyond score and length (e.g. scripts/can_failure_modes.py)."""
 
@@ -102,11 +86,12 @@ class EpisodeObserver(Protocol):
     def finish(self, i: int, env: Any) -> None: ...  # episode i is over; its env is still open
 
 
-def run_group(policy: DiffusionPolicy, controller: RTIController, seeds: list[int], cfg: EvalConfig, warm: bool,
-              observer: EpisodeObserver | None = None) -> ChunkResult:
+def run_group(policy: DiffusionPolicy, controller: RTIController, seeds: list[int], cfg: EvalConfig,
+              latency_warmed_up: bool, observer: EpisodeObserver | None = None) -> EpisodeGroup:
     """Roll out one episode per seed side by side, one controller call for all of them per env step.
 
-    warm: the latency warm-up is over (time every prediction); else the first `cfg.warmup_calls` are untimed.
+    latency_warmed_up: time every prediction (this process already predicted); else the first
+    `cfg.warmup_calls` predictions go untimed.
     """
     n = len(seeds)
     envs = [make_env(policy.cfg.task, start=cfg.start, max_episode_steps=cfg.max_steps) for _ in seeds]
@@ -130,7 +115,7 @@ def run_group(policy: DiffusionPolicy, controller: RTIController, seeds: list[in
         dt = time.perf_counter() - t0
         if controller.last_predicted is not None and bool(controller.last_predicted.any()):
             calls += 1
-            if warm or calls > cfg.warmup_calls:
+            if latency_warmed_up or calls > cfg.warmup_calls:
                 latencies.append(dt)
                 nfes.append(controller.last_nfe)
         for i, env in enumerate(envs):
@@ -152,7 +137,7 @@ def run_group(policy: DiffusionPolicy, controller: RTIController, seeds: list[in
             observer.finish(i, env)
         env.close()
     episodes = [EpisodeResult(s, float(scores[i]), bool(scores[i] >= 1.0), int(steps[i])) for i, s in enumerate(seeds)]
-    return ChunkResult(episodes, latencies, nfes, n)
+    return EpisodeGroup(episodes, latencies, nfes, n)
 
 
 def write_video(path: Path, frames: list[np.ndarray], fps: int = 10) -> None:
@@ -178,19 +163,17 @@ def _init_worker(cfg: EvalConfig) -> None:
         _WORKER.update(error=e)
 
 
-def _work(seeds: list[int]) -> ChunkResult:
+def _work(seeds: list[int]) -> EpisodeGroup:
     w = _WORKER
     if w.get("error") is not None:
         raise w["error"]
-    res = run_group(w["policy"], w["controller"], seeds, w["cfg"], warm=w["calls"] > 0)
+    res = run_group(w["policy"], w["controller"], seeds, w["cfg"], latency_warmed_up=w["calls"] > 0)
     w["calls"] += 1
     return res
 
 
-def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
-    """Run all episodes and return the summary (see rtidp.evaluate.metrics.summarise)."""
-    from rtidp.evaluate.metrics import summarise
-
+def evaluate(cfg: EvalConfig, progress: bool = True) -> EvalSummary:
+    """Run all episodes and return their summary."""
     if cfg.n_episodes < 1:
         raise ValueError("n_episodes must be >= 1")
     policy = load_policy_any(cfg.checkpoint, cfg.trust_pickle)  # validate before spawning workers
@@ -207,7 +190,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
         raise ValueError(f"videos are only recorded for pusht_state; {policy.cfg.task} runs without a renderer")
     seeds = cfg.seeds()
     groups = [seeds[i : i + cfg.batch] for i in range(0, len(seeds), cfg.batch)]
-    results: list[ChunkResult] = []
+    results: list[EpisodeGroup] = []
     bar = tqdm(total=len(seeds), desc=f"eval {cfg.sampler.kind}", unit="ep", disable=not progress, dynamic_ncols=True)
     t0 = time.perf_counter()
     if cfg.workers <= 1:
@@ -225,7 +208,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict[str, Any]:
                 bar.update(len(r.episodes))
     bar.close()
     summary = summarise(cfg, results, discrete_strategy(policy, cfg.sampler))
-    summary["eval_wall_time_s"] = round(time.perf_counter() - t0, 1)
+    summary.eval_wall_time_s = round(time.perf_counter() - t0, 1)
     return summary
 
 

@@ -64,8 +64,8 @@ class KRow:
     k: int
     lipschitz_max: float
     lipschitz_mean: float
-    c: float
-    C: float
+    step_factor: float  # c_k: the paper's per-step Lipschitz factor
+    cumulative_factor: float  # C(k) = prod c_j, j <= k
     map_factor: float
     map_cum: float
     deviation: float
@@ -234,8 +234,8 @@ def tune_k(
     for j, k in enumerate(ks):
         gap = _rms(guess, states[k])
         table.append(KRow(
-            k=k, lipschitz_max=float(lip.eps_max[k]), lipschitz_mean=float(lip.eps_mean[k]), c=float(c[k]),
-            C=float(C[k]), map_factor=float(lip.map_max[k]), map_cum=float(M[k]), deviation=float(dev[j]),
+            k=k, lipschitz_max=float(lip.eps_max[k]), lipschitz_mean=float(lip.eps_mean[k]), step_factor=float(c[k]),
+            cumulative_factor=float(C[k]), map_factor=float(lip.map_max[k]), map_cum=float(M[k]), deviation=float(dev[j]),
             norm_deviation=float(ndev[j]), start_gap=gap, bound_error=float(C[k]) * gap,
             local_error=float(M[k]) * gap, empirical_error=empirical[j],
         ))

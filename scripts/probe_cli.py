@@ -1,0 +1,148 @@
+"""Run a table of bad-input probes through the `rtidp` CLI and classify how each ends.
+
+Each probe is a fresh process with a 30 s limit, run in a scratch folder; outcomes: `clear` (exit 2 and a
+one-line `error:` message), `traceback`, `ran` (exit 0: the input was accepted), `hang` (over 30 s), or
+`other`. The table goes to results/bad_inputs_probe.md.
+
+  python scripts/probe_cli.py [--out results/bad_inputs_probe.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PUSHT = ROOT / "checkpoints" / "pusht_state.safetensors"
+LIFT = ROOT / "checkpoints" / "lift.safetensors"
+DP = ROOT / "tests" / "fixtures" / "diffusion_policy" / "pusht_lowdim_global.ckpt"
+
+
+def config(scratch: Path, name: str, section: str, **fields: object) -> str:
+    d = json.loads((ROOT / "configs" / "pusht_state.json").read_text())
+    d.setdefault(section, {}).update(fields)
+    p = scratch / f"{name}.json"
+    p.write_text(json.dumps(d))
+    return str(p)
+
+
+def probes(s: Path) -> list[tuple[str, list[str]]]:
+    finished = s / "finished_run"
+    finished.mkdir()
+    (finished / "latest.safetensors").write_bytes(PUSHT.read_bytes())
+    (s / "file").write_text("x")
+    ev = ["eval", "--checkpoint", str(PUSHT)]
+    return [
+        ("rti steps not descending, 2 workers", [*ev, "--sampler", "rti", "--rti-steps", "1,2,0"]),
+        ("rti steps not ending at 0", [*ev, "--sampler", "rti", "--rti-steps", "3,1"]),
+        ("rti steps out of range", [*ev, "--sampler", "rti", "--rti-steps", "100,0"]),
+        ("rti steps not integers", [*ev, "--sampler", "rti", "--rti-steps", "2.7,1,0"]),
+        ("n-action-steps -1", [*ev, "--n-action-steps", "-1"]),
+        ("n-action-steps 0", [*ev, "--n-action-steps", "0"]),
+        ("n-action-steps beyond the horizon", [*ev, "--n-action-steps", "16"]),
+        ("num-inference-steps 0", [*ev, "--sampler", "ddim", "--num-inference-steps", "0"]),
+        ("num-inference-steps 101", [*ev, "--sampler", "ddim", "--num-inference-steps", "101"]),
+        ("rti-steps with ddpm", [*ev, "--sampler", "ddpm", "--rti-steps", "2,1,0"]),
+        ("guess with ddim", [*ev, "--sampler", "ddim", "--guess", "renoise"]),
+        ("clip-factor -1", [*ev, "--sampler", "rti", "--clip-factor", "-1"]),
+        ("clip-factor nan", [*ev, "--sampler", "rti", "--clip-factor", "nan"]),
+        ("episodes 0", [*ev, "--episodes", "0"]),
+        ("episodes -3", [*ev, "--episodes", "-3"]),
+        ("batch 0", [*ev, "--batch", "0"]),
+        ("workers 0", [*ev, "--workers", "0"]),
+        ("max-steps 0", [*ev, "--max-steps", "0"]),
+        ("seed-start -1", [*ev, "--seed-start", "-1"]),
+        ("threads 0", [*ev, "--threads", "0"]),
+        ("video-episodes -1", [*ev, "--video-episodes", "-1"]),
+        ("json under a file", [*ev, "--json", str(s / "file" / "out.json")]),
+        ("json is a folder", [*ev, "--json", str(s)]),
+        ("video onto a file", [*ev, "--video", str(s / "file")]),
+        ("checkpoint missing", ["eval", "--checkpoint", str(s / "none.safetensors")]),
+        ("checkpoint is a text file", ["eval", "--checkpoint", str(s / "file")]),
+        ("checkpoint folder without config.json", ["eval", "--checkpoint", str(s)]),
+        ("steps file missing", [*ev, "--sampler", "rti", "--rti-steps-file", str(s / "none.json")]),
+        ("steps file not JSON", [*ev, "--sampler", "rti", "--rti-steps-file", str(s / "file")]),
+        ("start gym for Lift", ["eval", "--checkpoint", str(LIFT), "--start", "gym"]),
+        ("video for Lift", ["eval", "--checkpoint", str(LIFT), "--video", str(s / "vid")]),
+        ("train: out onto a finished run", ["train", "--config", str(ROOT / "configs" / "pusht_state.json"), "--out", str(finished)]),
+        ("train: config missing", ["train", "--config", str(s / "none.json")]),
+        ("train: max_steps 0", ["train", "--config", config(s, "a", "train", max_steps=0), "--out", str(s / "r1")]),
+        ("train: max_steps -1", ["train", "--config", config(s, "b", "train", max_steps=-1), "--out", str(s / "r2")]),
+        ("train: batch_size 0", ["train", "--config", config(s, "c", "train", batch_size=0), "--out", str(s / "r3")]),
+        ("train: checkpoint_every 0", ["train", "--config", config(s, "d", "train", checkpoint_every=0), "--out", str(s / "r4")]),
+        ("train: val_every -5", ["train", "--config", config(s, "e", "train", val_every=-5), "--out", str(s / "r5")]),
+        ("train: lr NaN", ["train", "--config", config(s, "f", "train", lr=float("nan")), "--out", str(s / "r6")]),
+        ("train: n_obs_steps 0", ["train", "--config", config(s, "g", "data", n_obs_steps=0), "--out", str(s / "r7")]),
+        ("train: val_ratio 1.0", ["train", "--config", config(s, "h", "data", val_ratio=1.0), "--out", str(s / "r8")]),
+        ("train: val_ratio -0.1", ["train", "--config", config(s, "i", "data", val_ratio=-0.1), "--out", str(s / "r9")]),
+        ("train: horizon 10 for 3 down_dims", ["train", "--config", config(s, "j", "data", horizon=10), "--out", str(s / "r10")]),
+        ("train: n_groups 7", ["train", "--config", config(s, "k", "model", n_groups=7), "--out", str(s / "r11")]),
+        ("train: prediction_type v", ["train", "--config", config(s, "l", "noise", prediction_type="v"), "--out", str(s / "r12")]),
+        ("train: beta_schedule bogus", ["train", "--config", config(s, "m", "noise", beta_schedule="bogus"), "--out", str(s / "r13")]),
+        ("train: unknown field", ["train", "--config", config(s, "n", "train", learning_rate=1e-4), "--out", str(s / "r14")]),
+        ("train: --max-steps 0", ["train", "--config", str(ROOT / "configs" / "pusht_state.json"), "--out", str(s / "r15"), "--max-steps", "0"]),
+        ("train: --resume missing", ["train", "--config", str(ROOT / "configs" / "pusht_state.json"), "--out", str(s / "r16"), "--resume", str(s / "none")]),
+        ("bench --backend foo", ["bench", "--backend", "foo"]),
+        ("bench --batch 0", ["bench", "--batch", "0"]),
+        ("bench --calls 0", ["bench", "--calls", "0"]),
+        ("bench --warmup -1", ["bench", "--warmup", "-1"]),
+        ("tune-k --tolerance 0", ["tune-k", "--tolerance", "0"]),
+        ("tune-k --max-k -1", ["tune-k", "--max-k", "-1"]),
+        ("tune-k --pairs 0", ["tune-k", "--pairs", "0"]),
+        ("compare --episodes 0", ["compare", "--episodes", "0"]),
+        ("compare --skip unknown", ["compare", "--skip", "nope"]),
+        ("compare --latency-calls 0", ["compare", "--latency-calls", "0"]),
+        ("demos --episodes 0", ["demos", "lift_lowdim", "--out", str(s / "d.hdf5"), "--episodes", "0"]),
+        ("demos out under a file", ["demos", "lift_lowdim", "--out", str(s / "file" / "d.hdf5")]),
+        ("import missing source", ["import", str(s / "none.ckpt"), "--out", str(s / "x.safetensors")]),
+        ("import onto an existing file", ["import", str(DP), "--out", str(s / "file")]),
+        ("import a text file as .ckpt", ["import", str(s / "file"), "--out", str(s / "y.safetensors")]),
+    ]
+
+
+def classify(p: subprocess.CompletedProcess | None) -> str:
+    if p is None:
+        return "hang"
+    err = p.stderr.strip().splitlines()
+    if "Traceback" in p.stderr:
+        return "traceback"
+    if p.returncode == 2 and err and (err[-1].startswith("error:") or ": error: " in err[-1]):  # ours or argparse's
+        return "clear"
+    return "ran" if p.returncode == 0 else "other"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=str(ROOT / "results" / "bad_inputs_probe.md"))
+    args = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        scratch = Path(tmp)
+        for name, argv in probes(scratch):
+            t0 = time.perf_counter()
+            try:
+                p = subprocess.run([sys.executable, "-m", "rtidp.cli", *argv], capture_output=True, text=True,
+                                   timeout=30, cwd=scratch)
+            except subprocess.TimeoutExpired:
+                p = None
+            outcome = classify(p)
+            msg = "" if p is None else (p.stderr.strip().splitlines() or [""])[-1][:160]
+            rows.append((name, outcome, round(time.perf_counter() - t0, 1), msg))
+            print(f"{outcome:9s} {rows[-1][2]:5.1f}s  {name}: {msg}", flush=True)
+    counts = {k: sum(r[1] == k for r in rows) for k in ("clear", "traceback", "ran", "hang", "other")}
+    lines = [f"# CLI bad-input probes ({len(rows)} cases): " + ", ".join(f"{v} {k}" for k, v in counts.items()),
+             "", "Command: `python scripts/probe_cli.py` (each probe a fresh process, 30 s limit).", "",
+             "| probe | outcome | s | last stderr line |", "|---|---|---:|---|"]
+    lines += [f"| {n} | {o} | {t} | {m.replace('|', '/')} |" for n, o, t, m in rows]
+    Path(args.out).write_text("\n".join(lines) + "\n")
+    print(lines[0])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,74 @@
+"""What an evaluation produces: per-episode results, a worker's group of episodes, and the typed summary."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass
+class EpisodeResult:
+    seed: int
+    score: float  # max reward over the episode (Push-T: coverage / 0.95, capped at 1; robosuite: success)
+    success: bool
+    steps: int
+
+
+@dataclass
+class EpisodeGroup:
+    """What a worker sends back for one group of episodes run side by side."""
+
+    episodes: list[EpisodeResult]
+    latencies_s: list[float]  # wall time of each timed prediction (one controller call that predicted)
+    nfes: list[float]  # network evaluations per environment of the same predictions
+    batch: int
+
+
+@dataclass
+class EvalSummary:
+    """The figures of one evaluation; `to_json` is the dict `rtidp eval --json` writes."""
+
+    sampler: str
+    sampler_spec: dict[str, Any]
+    rti_steps: list[int] | None
+    guess: str | None
+    discrete_strategy: str
+    checkpoint: str
+    n_episodes: int
+    seed_start: int
+    start: str
+    max_steps: int | None
+    n_action_steps: int
+    score_mean: float
+    score_std: float
+    score_min: float
+    success_rate: float
+    nfe_per_prediction: float | None
+    latency_ms_median: float | None
+    latency_ms_p90: float | None
+    latency_ms_max: float | None
+    n_timed_predictions: int
+    prediction_batch: int
+    workers: int
+    threads_per_worker: int
+    machine: str
+    torch: str
+    episodes: list[dict[str, Any]] = field(default_factory=list)
+    eval_wall_time_s: float | None = None
+
+    @property
+    def mean_steps(self) -> float:
+        return sum(e["steps"] for e in self.episodes) / max(1, len(self.episodes))
+
+    @property
+    def scores(self) -> list[float]:
+        return [e["score"] for e in self.episodes]
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> "EvalSummary":
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})

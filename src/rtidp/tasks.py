@@ -1,0 +1,44 @@
+"""The tasks rtidp evaluates: names, observation keys and episode caps (plain data, no simulator imports)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+PUSHT = "pusht_state"
+PUSHT_MAX_STEPS = 300  # Diffusion Policy's Push-T episode cap
+
+OBS_KEYS = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+ROBOSUITE_ENV_TYPE = 1  # robomimic's EnvType.ROBOSUITE_TYPE, as stored in a dataset's env_args
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One robosuite task as Diffusion Policy evaluates it."""
+
+    env_name: str
+    obs_dim: int
+    max_steps: int  # DP's robomimic runner cap for the task's "ph" data
+    object_keys: tuple[str, ...]  # robomimic's order of the `object` vector (robosuite 1.5 orders it otherwise)
+
+
+TASKS: dict[str, TaskSpec] = {
+    "lift_lowdim": TaskSpec("Lift", 19, 400, ("cube_pos", "cube_quat", "gripper_to_cube_pos")),
+    "can_lowdim": TaskSpec(
+        "PickPlaceCan", 23, 400, ("Can_pos", "Can_quat", "Can_to_robot0_eef_pos", "Can_to_robot0_eef_quat")
+    ),
+}
+
+
+def task_spec(task: str) -> TaskSpec:
+    if task not in TASKS:
+        raise ValueError(f"unknown robosuite task {task!r}; available: {sorted(TASKS)}")
+    return TASKS[task]
+
+
+def available_tasks() -> list[str]:
+    return [PUSHT, *TASKS]
+
+
+def default_max_steps(task: str) -> int:
+    """Diffusion Policy's episode cap for the task."""
+    return PUSHT_MAX_STEPS if task == PUSHT else task_spec(task).max_steps
