@@ -159,6 +159,9 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
+    from rtidp.cli import set_checkout_defaults
+
+    set_checkout_defaults()
     if args.summarise:
         (args.summarise / "README.md").write_text(HEADER + summarise(args.summarise))
         print((args.summarise / "README.md").read_text())

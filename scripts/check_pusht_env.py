@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rtidp.cli import set_checkout_defaults
 from rtidp.config import default_pusht_zarr
 from rtidp.data.replay import ReplayBuffer
 from rtidp.envs import PushTKeypointsEnv, body_keypoints, world_keypoints
@@ -166,6 +167,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--zarr", default=None, help="replay buffer (default: the shared Push-T dataset)")
     args = parser.parse_args()
+    set_checkout_defaults()
     buf = ReplayBuffer(args.zarr or default_pusht_zarr())
     check_keypoints(buf)
     check_replay(buf, min(args.episodes, buf.n_episodes))

@@ -137,6 +137,9 @@ def main() -> None:
     ap.add_argument("--search-only", action="store_true", help="stop after the search (search.{json,md}); no comparison")
     ap.add_argument("--no-cache", action="store_true", help="re-run search evaluations recorded in runs/eval_cache/<task>.jsonl")
     args = ap.parse_args()
+    from rtidp.cli import set_checkout_defaults
+
+    set_checkout_defaults()
     args.skip = {x.strip() for x in args.skip_rows.split(",") if x.strip()}
     if unknown := args.skip - {"dp-scaled", "ddim-scale"}:  # checked before minutes of search, not after
         ap.error(f"--skip-rows: unknown row kinds {sorted(unknown)}")

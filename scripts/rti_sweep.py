@@ -42,6 +42,9 @@ def main() -> None:
     ap.add_argument("--only", help="comma-separated variant indices to run")
     ap.add_argument("--out", default="results/rti_sweep")
     args = ap.parse_args()
+    from rtidp.cli import set_checkout_defaults
+
+    set_checkout_defaults()
     chosen = VARIANTS if not args.only else [VARIANTS[int(i)] for i in args.only.split(",")]
     rows = []
     for name, spec, n_act in tqdm(chosen, desc="sweep", unit="variant"):

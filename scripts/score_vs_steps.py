@@ -22,6 +22,9 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default="results/pusht_score_vs_steps")
     args = ap.parse_args()
+    from rtidp.cli import set_checkout_defaults
+
+    set_checkout_defaults()
     run = Path(args.run)
     ckpts = sorted((run / "snapshots").glob("step_*.safetensors"))
     if (run / "policy.safetensors").is_file():

@@ -8,7 +8,10 @@ import numpy as np
 import pytest
 import torch
 
+from rtidp.cli import set_checkout_defaults
 from rtidp.config import DataConfig, ModelConfig, PolicyConfig, TrainConfig, default_pusht_zarr
+
+set_checkout_defaults()  # the shared Push-T zarr beside the checkout, as the `rtidp` command finds it
 from rtidp.data.dataset import WindowDataset
 from rtidp.data.windows import window_indices
 

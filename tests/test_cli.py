@@ -1,5 +1,5 @@
 from rtidp.cli import main
-from rtidp.config import REPO_ROOT
+from rtidp.cli import CHECKOUT as REPO_ROOT
 
 
 def test_missing_dataset_and_checkpoint_are_named_errors(tmp_path, monkeypatch, capsys):

@@ -91,10 +91,21 @@ def cmd_import(args: argparse.Namespace) -> int:
     return 0
 
 
-def bundled_checkpoint() -> Path:
-    from rtidp.config import REPO_ROOT
+CHECKOUT = Path(__file__).resolve().parents[2]  # the source checkout (with an editable install)
 
-    return REPO_ROOT / "checkpoints" / "pusht_state.safetensors"
+
+def bundled_checkpoint() -> Path:
+    return CHECKOUT / "checkpoints" / "pusht_state.safetensors"
+
+
+def set_checkout_defaults() -> None:
+    """The command's defaults from the checkout: the shared Push-T zarr beside it, relative data paths from its root."""
+    import os
+
+    from rtidp.config import DATA_ROOT_ENV, PUSHT_ZARR_ENV
+
+    os.environ.setdefault(PUSHT_ZARR_ENV, str(CHECKOUT.parent / "shared" / "data" / "pusht" / "pusht_cchi_v7_replay.zarr"))
+    os.environ.setdefault(DATA_ROOT_ENV, str(CHECKOUT))
 
 
 def parse_int_list(text: str) -> tuple[int, ...]:
@@ -434,6 +445,7 @@ def main(argv: list[str] | None = None) -> int:
     from rtidp.theory.tune import StepsFileError
 
     args = build_parser().parse_args(argv)
+    set_checkout_defaults()  # inherited by worker processes
     try:
         return int(args.func(args) or 0)
     except (CheckpointError, DatasetError, ConfigError, StepsFileError, FileNotFoundError, FileExistsError, ValueError,

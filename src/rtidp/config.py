@@ -10,9 +10,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_PUSHT_ZARR = REPO_ROOT.parent / "shared" / "data" / "pusht" / "pusht_cchi_v7_replay.zarr"
-PUSHT_ZARR_ENV = "RTIDP_PUSHT_ZARR"
+PUSHT_ZARR_ENV = "RTIDP_PUSHT_ZARR"  # the Push-T replay buffer used when a config names no data.path
+DATA_ROOT_ENV = "RTIDP_DATA_ROOT"  # a second folder relative data.path values are looked up in
 
 
 class ConfigError(ValueError):
@@ -40,9 +39,12 @@ def _int_at_least(obj: Any, section: str, name: str, low: int, optional: bool = 
 
 
 def default_pusht_zarr() -> Path:
-    """The shared Push-T replay buffer, overridable by the RTIDP_PUSHT_ZARR environment variable."""
+    """The Push-T replay buffer named by $RTIDP_PUSHT_ZARR (the `rtidp` command sets it to the checkout's
+    shared copy when unset); the library itself assumes no file layout."""
     env = os.environ.get(PUSHT_ZARR_ENV)
-    return Path(env) if env else DEFAULT_PUSHT_ZARR
+    if not env:
+        raise ConfigError(f"no Push-T dataset given: set data.path in the config or ${PUSHT_ZARR_ENV}")
+    return Path(env)
 
 
 @dataclass
@@ -75,11 +77,14 @@ class DataConfig:
                  "data.obs_index", "must be a permutation of 0..n-1 (or empty)", self.obs_index)
 
     def resolved_path(self) -> Path:
-        """The dataset path; a relative one is taken from the working directory, else from the repository root."""
+        """The dataset path; a relative one is taken from the working directory, else from $RTIDP_DATA_ROOT."""
         if not self.path:
             return default_pusht_zarr()
         p = Path(self.path)
-        return p if p.is_absolute() or p.exists() or not (REPO_ROOT / p).exists() else REPO_ROOT / p
+        root = os.environ.get(DATA_ROOT_ENV)
+        if p.is_absolute() or p.exists() or not root or not (Path(root) / p).exists():
+            return p
+        return Path(root) / p
 
 
 @dataclass
