@@ -1,7 +1,14 @@
 #!/usr/bin/env bash
-# Quick start, part 1: set up, then compare DP, DDIM and RTI on the bundled Push-T policy (50 test seeds).
+# Quick start, part 1: set up, then compare DP, DDIM and RTI side by side on the bundled Push-T policy.
+#   bash scripts/main.sh          20 test seeds, every row but the slow "DDPM-100, 1 action" (a few minutes here)
+#   bash scripts/main.sh --full   the README's comparison: 50 test seeds, every row, into results/pusht_compare
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 . .venv/bin/activate
-rtidp compare "$@"
+if [ "${1:-}" = "--full" ]; then
+  shift
+  rtidp compare --episodes 50 --out results/pusht_compare "$@"
+else
+  rtidp compare --episodes 20 --skip 'DDPM-100, 1 action' --latency-calls 40 --out runs/quick_compare "$@"
+fi

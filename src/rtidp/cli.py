@@ -444,7 +444,13 @@ def main(argv: list[str] | None = None) -> int:
     from rtidp.model.checkpoint import CheckpointError
     from rtidp.theory.tune import StepsFileError
 
+    import logging
+
     args = build_parser().parse_args(argv)
+    lib = logging.getLogger("rtidp")  # the library's notes on stderr; other libraries' loggers untouched
+    if not lib.handlers:
+        lib.addHandler(logging.StreamHandler())
+        lib.setLevel(logging.INFO)
     set_checkout_defaults()  # inherited by worker processes
     try:
         return int(args.func(args) or 0)

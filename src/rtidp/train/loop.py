@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import re
@@ -31,6 +32,7 @@ from rtidp.model.checkpoint import (
 from rtidp.model.policy import DiffusionPolicy
 
 LOG_EVERY = 50
+log = logging.getLogger(__name__)
 RUN_FILES = ("latest.safetensors", "policy.safetensors", "log.jsonl")
 _TMP = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.tmp$")
 
@@ -193,7 +195,7 @@ class Trainer:
         stop = min(max_steps or tc.max_steps, tc.max_steps)
         self.out.mkdir(parents=True, exist_ok=True)
         for f in clean_stale_tmp(self.out):
-            tqdm.write(f"removed {f} (left by an interrupted save)")
+            log.info("removed %s (left by an interrupted save)", f)
         self.cfg.save(self.out / "config.json")
         latest = self.out / "latest.safetensors"
         if tc.snapshot_every and self.step and self.step % tc.snapshot_every == 0:
