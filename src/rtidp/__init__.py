@@ -1,6 +1,6 @@
 """rtidp: Real-Time Iteration for Diffusion Policy.
 
-`from rtidp import RTIController, load_policy` are the entry points; they are imported on first use, so
+`from rtidp import RTIController, SamplerSpec, load_policy_any` are the entry points; they are imported on first use, so
 `import rtidp` (and the CLI's --help) stays light.
 """
 
@@ -9,12 +9,13 @@ from __future__ import annotations
 from typing import Any
 
 __version__ = "0.1.0"
-__all__ = ["RTIController", "SamplerSpec", "load_policy"]
+__all__ = ["RTIController", "SamplerSpec", "load_policy", "load_policy_any"]
 
 _LAZY = {
     "RTIController": "rtidp.control.controller",
     "SamplerSpec": "rtidp.sampling.factory",
     "load_policy": "rtidp.model.checkpoint",
+    "load_policy_any": "rtidp.interop",
 }
 
 

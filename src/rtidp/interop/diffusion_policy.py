@@ -18,7 +18,7 @@ import torch
 
 from rtidp.config import DataConfig, ModelConfig, NoiseConfig, PolicyConfig
 from rtidp.interop.safe_pickle import load_checkpoint, to_plain
-from rtidp.model.checkpoint import CheckpointError, check_normalizers
+from rtidp.model.checkpoint import CheckpointError, check_normalizers, load_network
 from rtidp.model.policy import DiffusionPolicy
 
 LOWDIM_UNET = "DiffusionUnetLowdimPolicy"
@@ -137,16 +137,7 @@ def load_dp_checkpoint(path: str | Path, trust_pickle: bool = False, use_ema: bo
     if not isinstance(sd, dict):
         raise CheckpointError(f"{path}: state_dicts has no {which!r} (keys: {sorted(payload['state_dicts'])})")
     policy = DiffusionPolicy(pcfg)
-    weights = {k[len("model."):]: v for k, v in sd.items() if k.startswith("model.")}
-    expected = policy.model.state_dict()
-    missing, extra = sorted(set(expected) - set(weights)), sorted(set(weights) - set(expected))
-    if missing or extra:
-        raise CheckpointError(f"{path}: state_dicts.{which} does not match its config's network: "
-                              f"missing {missing[:3]}, unexpected {extra[:3]}")
-    for k, v in expected.items():
-        if weights[k].shape != v.shape:
-            raise CheckpointError(f"{path}: tensor 'model.{k}' has shape {tuple(weights[k].shape)}, its config implies {tuple(v.shape)}")
-    policy.model.load_state_dict(weights)
+    load_network(policy, {k[len("model."):]: v for k, v in sd.items() if k.startswith("model.")}, f"{path}: state_dicts.{which}")
     for name, norm in (("obs", policy.obs_normalizer), ("action", policy.action_normalizer)):
         for field in ("scale", "offset"):
             t = _tensor(sd, f"normalizer.params_dict.{name}.{field}", path, which)

@@ -21,7 +21,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file
 
 from rtidp.config import DataConfig, ModelConfig, NoiseConfig, PolicyConfig
-from rtidp.model.checkpoint import CheckpointError, check_normalizers
+from rtidp.model.checkpoint import CheckpointError, check_normalizers, load_network
 from rtidp.model.policy import DiffusionPolicy
 
 STATE, ENV_STATE, ACTION = "observation.state", "observation.environment_state", "action"
@@ -171,16 +171,8 @@ def load_lerobot_policy(folder: str | Path, task: str | None = None) -> Diffusio
                           num_inference_steps=cfg.get("num_inference_steps")),
     )
     policy = DiffusionPolicy(pcfg)
-    weights = {unet_key(k): v for k, v in tensors.items() if k.startswith("diffusion.unet.")}
-    expected = policy.model.state_dict()
-    missing, extra = sorted(set(expected) - set(weights)), sorted(set(weights) - set(expected))
-    if missing or extra:
-        raise CheckpointError(f"{folder}: model.safetensors does not match config.json's network: missing "
-                              f"{missing[:3]}, unexpected {extra[:3]}")
-    for k, v in expected.items():
-        if weights[k].shape != v.shape:
-            raise CheckpointError(f"{folder}: tensor {k!r} has shape {tuple(weights[k].shape)}, config.json implies {tuple(v.shape)}")
-    policy.model.load_state_dict(weights)
+    load_network(policy, {unet_key(k): v for k, v in tensors.items() if k.startswith("diffusion.unet.")},
+                 f"{folder}/model.safetensors")
     stats, norm_map, legacy = _stats(folder, tensors, cfg)
     types = {STATE: "STATE", ENV_STATE: "ENV"}
     parts = [_affine(k, types[k], d, stats, norm_map, legacy, folder) for k, d in dims.items()]  # LeRobot's order

@@ -127,6 +127,20 @@ def policy_from_tensors(path: Path, tensors: dict[str, torch.Tensor], meta: dict
     return policy
 
 
+def load_network(policy: DiffusionPolicy, weights: dict[str, torch.Tensor], where: str) -> None:
+    """Load foreign weights (already renamed to rtidp's names) into the policy's network, every name and shape
+    checked; `where` names the source in errors (e.g. "x.ckpt: state_dicts.ema_model")."""
+    expected = policy.model.state_dict()
+    missing, extra = sorted(set(expected) - set(weights)), sorted(set(weights) - set(expected))
+    if missing or extra:
+        raise CheckpointError(f"{where} does not match the network its config describes: "
+                              f"missing {missing[:3]}, unexpected {extra[:3]}")
+    for k, v in expected.items():
+        if weights[k].shape != v.shape:
+            raise CheckpointError(f"{where}: tensor {k!r} has shape {tuple(weights[k].shape)}, the config implies {tuple(v.shape)}")
+    policy.model.load_state_dict(weights)
+
+
 def check_normalizers(policy: DiffusionPolicy, path: str | Path) -> None:
     """Refuse normalisers that would give NaN or inf actions (a zero or non-finite scale or offset)."""
     for name in ("obs_normalizer", "action_normalizer"):

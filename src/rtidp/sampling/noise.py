@@ -59,19 +59,17 @@ def noise_config(schedule: Schedule) -> NoiseConfig:
     )
 
 
+def _betas_kwargs(c: NoiseConfig) -> dict[str, Any]:
+    """The constructor arguments DDPM and DDIM share."""
+    return {"num_train_timesteps": c.num_train_timesteps, "beta_start": c.beta_start, "beta_end": c.beta_end,
+            "beta_schedule": c.beta_schedule, "clip_sample": c.clip_sample, "clip_sample_range": c.clip_sample_range,
+            "prediction_type": c.prediction_type}
+
+
 def ddpm_scheduler(schedule: Schedule) -> DDPMScheduler:
     """A fresh DDPMScheduler over the schedule's betas."""
     c = noise_config(schedule)
-    return DDPMScheduler(
-        num_train_timesteps=c.num_train_timesteps,
-        beta_start=c.beta_start,
-        beta_end=c.beta_end,
-        beta_schedule=c.beta_schedule,
-        variance_type=c.variance_type,
-        clip_sample=c.clip_sample,
-        clip_sample_range=c.clip_sample_range,
-        prediction_type=c.prediction_type,
-    )
+    return DDPMScheduler(**_betas_kwargs(c), variance_type=c.variance_type)
 
 
 def ddim_scheduler(schedule: Schedule) -> DDIMScheduler:
@@ -79,15 +77,4 @@ def ddim_scheduler(schedule: Schedule) -> DDIMScheduler:
     as Diffusion Policy's DDIM configs."""
     if isinstance(schedule, DDIMScheduler):
         return DDIMScheduler.from_config(schedule.config)
-    c = noise_config(schedule)
-    return DDIMScheduler(
-        num_train_timesteps=c.num_train_timesteps,
-        beta_start=c.beta_start,
-        beta_end=c.beta_end,
-        beta_schedule=c.beta_schedule,
-        clip_sample=c.clip_sample,
-        clip_sample_range=c.clip_sample_range,
-        prediction_type=c.prediction_type,
-        set_alpha_to_one=True,
-        steps_offset=0,
-    )
+    return DDIMScheduler(**_betas_kwargs(noise_config(schedule)), set_alpha_to_one=True, steps_offset=0)
