@@ -19,81 +19,44 @@ import platform
 import time
 from pathlib import Path
 
-from rtidp.evaluate.cache import EvalCache, eval_key
-from rtidp.evaluate.compare import Row, compare, format_markdown, write_outputs
-from rtidp.evaluate.rollout import EvalConfig, evaluate, group_per_worker
+from rtidp.evaluate.compare import RTI_CLIP_FACTOR, Row, compare, format_markdown, write_outputs
+from rtidp.evaluate.search import (DEFAULT_KS, Evaluation, SearchSettings, cached_candidates, dp_reference,
+                                   lists_from_ks, search_steps)
 from rtidp.sampling.factory import SamplerSpec
 from rtidp.theory.tune import load_steps
 
-CANDIDATE_KS = (0, 1, 2, 4, 6, 9, 12, 15, 18)
-CLIP_FACTOR = 10.0
+CLIP_FACTOR = RTI_CLIP_FACTOR  # 10
 
 
-def success_key(checkpoint: str, spec: SamplerSpec, n_action: int, episodes: int, seed_start: int,
-                max_steps: int | None) -> str:
-    return eval_key(checkpoint, spec.to_dict(), n_action, episodes, seed_start, max_steps)
+def tried_row(ev: Evaluation, auto: list[int] | None) -> dict:
+    """One search.json row: the cached record, marked when it is the automatic K' list."""
+    return {**ev.record(), "auto": bool(auto) and list(auto) == list(ev.steps)}
 
 
-def success(checkpoint: str, spec: SamplerSpec, n_action: int, episodes: int, seed_start: int, workers: int,
-            max_steps: int | None = None, cache: EvalCache | None = None) -> dict:
-    key = success_key(checkpoint, spec, n_action, episodes, seed_start, max_steps)
-    if cache is not None and (hit := cache.get(key)) is not None:
-        return hit
-    cfg = EvalConfig(checkpoint=checkpoint, sampler=spec, n_episodes=episodes, seed_start=seed_start,
-                     n_action_steps=n_action, workers=workers, batch=group_per_worker(episodes, workers), max_steps=max_steps)
-    s = evaluate(cfg, progress=False)
-    r = {"sampler": spec.label, "spec": spec.to_dict(), "checkpoint": checkpoint, "n_action_steps": n_action,
-         "success_rate": s.success_rate, "nfe": s.nfe_per_prediction, "wall_s": s.eval_wall_time_s,
-         "mean_steps": sum(e["steps"] for e in s.episodes) / len(s.episodes)}
-    if cache is not None:
-        cache.put(key, r)
-    return r
-
-
-def cached(checkpoint: str, steps: tuple[int, ...], clip: float | None, args) -> dict | None:
-    spec = SamplerSpec("rti", rti_steps=steps, clip_factor=clip)
-    return args.cache.get(success_key(checkpoint, spec, 1, args.episodes, args.tune_seed_start, args.max_steps))
-
-
-def search(name: str, checkpoint: str, clip: float | None, auto: list[int] | None, target: float, args,
+def search(name: str, checkpoint: str, clip: float | None, auto: list[int] | None, dp: Evaluation, args,
            fixed: list[int] | None = None) -> dict:
-    """Smallest step list (by NFE) whose success reaches `target`, by bisection over the candidates sorted by
-    length (success is taken to grow with the list: each 50-episode robosuite evaluation costs minutes here);
-    the auto K' list is one candidate. If none reaches the target, the best one tried is kept. `fixed` skips
-    the search (keeps that list and reports only the candidates already in the cache)."""
-    lists = [tuple(range(int(k), -1, -1)) for k in args.ks.split(",")]
+    """rtidp.evaluate.search over [K'..0] for --ks plus the automatic K' list, as a search.json entry.
+    `fixed` skips the search (keeps that list and reports only the candidates already in the cache)."""
+    lists = list(lists_from_ks([int(k) for k in args.ks.split(",")]))
     if auto and tuple(auto) not in lists:
         lists.append(tuple(auto))
-    lists = sorted(set(lists), key=len)
-    if fixed is not None:  # no search: report the candidates already evaluated, keep `fixed`
-        tried = [r for steps in lists if (r := cached(checkpoint, steps, clip, args)) is not None]
-        for r in tried:
-            r["auto"] = bool(auto) and list(auto) == list(r["spec"]["rti_steps"])
+    settings = SearchSettings(checkpoint, tuple(lists), seed_start=args.tune_seed_start, episodes=args.episodes,
+                              tolerance=args.tolerance, max_steps=args.max_steps, clip_factor=clip, n_action_steps=1,
+                              workers=args.workers, cache=args.cache)
+    candidates = [list(x) for x in settings.ordered()]
+    if fixed is not None:
+        tried = [tried_row(e, auto) for e in cached_candidates(settings)]
         return {"strategy": name, "chosen": list(fixed), "met": None, "tried": tried, "fixed": True,
-                "candidates": [list(x) for x in lists]}
-    tried, lo, hi, first_met = [], 0, len(lists) - 1, None
-    while lo <= hi:
-        mid = (lo + hi) // 2
-        steps = lists[mid]
-        r = success(checkpoint, SamplerSpec("rti", rti_steps=steps, clip_factor=clip), 1, args.episodes,
-                    args.tune_seed_start, args.workers, args.max_steps, args.cache)
-        r["auto"] = bool(auto) and tuple(auto) == steps
-        tried.append(r)
-        met = r["success_rate"] >= target - 1e-9
-        print(f"  {name} {list(steps)}: success {r['success_rate']:.2f} (target {target:.2f}){' [auto]' if r['auto'] else ''}",
-              flush=True)
-        if met:
-            first_met, hi = mid, mid - 1
-        else:
-            lo = mid + 1
-    tried.sort(key=lambda r: len(r["spec"]["rti_steps"]))
-    if first_met is not None:
-        chosen = list(lists[first_met])
-    else:
-        best = max(tried, key=lambda r: (r["success_rate"], -len(r["spec"]["rti_steps"])))
-        chosen = list(best["spec"]["rti_steps"])
-    return {"strategy": name, "chosen": chosen, "met": first_met is not None, "tried": tried,
-            "candidates": [list(x) for x in lists]}
+                "candidates": candidates}
+    target = dp.success - args.tolerance
+
+    def show(ev: Evaluation) -> None:
+        mark = " [auto]" if auto and list(auto) == list(ev.steps) else ""
+        print(f"  {name} {list(ev.steps)}: success {ev.success:.2f} (target {target:.2f}){mark}", flush=True)
+
+    res = search_steps(settings, dp=dp, on_result=show)
+    return {"strategy": name, "chosen": list(res.chosen), "met": res.met,
+            "tried": [tried_row(e, auto) for e in res.evaluated], "candidates": candidates}
 
 
 def search_markdown(search_out: dict) -> str:
@@ -128,7 +91,7 @@ def main() -> None:
     ap.add_argument("--tolerance", type=float, default=0.05)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--latency-calls", type=int, default=100)
-    ap.add_argument("--ks", default=",".join(map(str, CANDIDATE_KS)), help="candidate K' (lists [K'..0])")
+    ap.add_argument("--ks", default=",".join(map(str, DEFAULT_KS)), help="candidate K' (lists [K'..0])")
     ap.add_argument("--max-steps", type=int, help="episode cap (default: the task's, 400)")
     ap.add_argument("--out", help="default results/robomimic_<task>")
     ap.add_argument("--clip-k", type=int, help="skip RTI-clip's search and use [K..0] (cached evaluations still listed)")
@@ -143,7 +106,7 @@ def main() -> None:
     args.skip = {x.strip() for x in args.skip_rows.split(",") if x.strip()}
     if unknown := args.skip - {"dp-scaled", "ddim-scale"}:  # checked before minutes of search, not after
         ap.error(f"--skip-rows: unknown row kinds {sorted(unknown)}")
-    args.cache = EvalCache(None if args.no_cache else Path(f"runs/eval_cache/{args.task}.jsonl"))
+    args.cache = None if args.no_cache else Path(f"runs/eval_cache/{args.task}.jsonl")
     raw = args.raw or f"checkpoints/{args.task}.safetensors"
     scaled = args.scaled or f"checkpoints/{args.task}_scale.safetensors"
     out = Path(args.out or f"results/robomimic_{args.task}")
@@ -158,13 +121,15 @@ def main() -> None:
             print(f"note: {f} not found (run rtidp tune-k); searching without the automatic K' candidate")
 
     print(f"search on seeds {args.tune_seed_start}..{args.tune_seed_start + args.episodes - 1}", flush=True)
-    dp_tune = success(raw, SamplerSpec("ddpm"), 8, args.episodes, args.tune_seed_start, args.workers, args.max_steps,
-                      args.cache)
-    target = dp_tune["success_rate"] - args.tolerance
-    print(f"  DP success {dp_tune['success_rate']:.2f} -> target {target:.2f}", flush=True)
+    dp = dp_reference(SearchSettings(raw, seed_start=args.tune_seed_start, episodes=args.episodes,
+                                     tolerance=args.tolerance, max_steps=args.max_steps, workers=args.workers,
+                                     cache=args.cache))
+    dp_tune = dp.record()
+    target = dp.success - args.tolerance
+    print(f"  DP success {dp.success:.2f} -> target {target:.2f}", flush=True)
     fixed = {k: None if v is None else list(range(v, -1, -1)) for k, v in (("clip", args.clip_k), ("scale", args.scale_k))}
-    clip = search("RTI-clip", raw, CLIP_FACTOR, auto["clip"], target, args, fixed["clip"])
-    scale = search("RTI-scale", scaled, None, auto["scale"], target, args, fixed["scale"])
+    clip = search("RTI-clip", raw, CLIP_FACTOR, auto["clip"], dp, args, fixed["clip"])
+    scale = search("RTI-scale", scaled, None, auto["scale"], dp, args, fixed["scale"])
     search_out = {"task": args.task, "tune_seed_start": args.tune_seed_start, "episodes": args.episodes,
                   "tolerance": args.tolerance, "dp": dp_tune, "target": target, "searches": [clip, scale],
                   "candidate_ks": args.ks}

@@ -94,17 +94,13 @@ def test_can_failure_modes_script_runs_and_summarises(tmp_path, one_thread):
     """The Can diagnostic rolls out a (random) policy, files every episode under one category and tables it."""
     import argparse
     import dataclasses
-    import importlib.util
     import json
-    from pathlib import Path
 
     import torch
 
+    from rtidp.evaluate import diagnostics as fm
     from rtidp.model.checkpoint import save_policy
 
-    spec = importlib.util.spec_from_file_location("fm", Path(__file__).parents[1] / "scripts" / "can_failure_modes.py")
-    fm = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(fm)
     assert fm.episode_category(True, True, 0.0, False) == "success"
     assert fm.episode_category(False, False, 0.3, True) == "no-close"
     assert fm.episode_category(False, True, 0.01, True) == "missed"

@@ -261,20 +261,26 @@ def cmd_tune_k(args: argparse.Namespace) -> int:
 def cmd_compare(args: argparse.Namespace) -> int:
     import platform
 
-    from rtidp.evaluate.compare import compare, default_rows, format_markdown, write_outputs
+    from rtidp.evaluate.compare import check_rows, compare, default_rows, format_markdown, load_rows, write_outputs
+    from rtidp.interop import load_policy_any
     from rtidp.theory.tune import load_steps
 
     ckpt = checkpoint_arg(args)
     if not ckpt.exists():
         print(f"error: checkpoint not found: {ckpt}", file=sys.stderr)
         return 2
-    auto = None
-    steps_file = Path(args.rti_steps_file)
-    if steps_file.is_file():
-        auto = load_steps(steps_file)
+    policy = load_policy_any(ckpt, args.trust_pickle)
+    policy_cfg = policy.cfg
+    if args.rows:
+        rows = load_rows(args.rows)
     else:
-        print(f"note: {steps_file} not found; run `rtidp tune-k` to add the automatic-K' row", file=sys.stderr)
-    rows = default_rows(auto)
+        auto = None
+        steps_file = Path(args.rti_steps_file)
+        if steps_file.is_file():
+            auto = load_steps(steps_file)
+        else:
+            print(f"note: {steps_file} not found; run `rtidp tune-k` to add the automatic-K' row", file=sys.stderr)
+        rows = default_rows(auto, policy_cfg)
     unknown = set(args.skip) - {r.name for r in rows}
     if unknown:
         print(f"error: --skip {sorted(unknown)} names no row; rows: {[r.name for r in rows]}", file=sys.stderr)
@@ -284,14 +290,14 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise ValueError("--skip left no row to compare")
     from rtidp.envs.registry import default_max_steps
     from rtidp.evaluate.rollout import EvalConfig
-    from rtidp.interop import load_policy_any
     from rtidp.paths import check_writable_dir
 
     EvalConfig(checkpoint=str(ckpt), n_episodes=args.episodes, seed_start=args.seed_start, workers=args.workers)  # validates
     if args.latency_calls < 1:
         raise ValueError(f"--latency-calls must be >= 1, got {args.latency_calls}")
     check_writable_dir(args.out, "--out")
-    task = load_policy_any(ckpt, args.trust_pickle).cfg.task
+    check_rows(rows, str(ckpt), args.trust_pickle, loaded={str(ckpt): policy})
+    task = policy_cfg.task
     results = compare(str(ckpt), rows, args.episodes, args.seed_start, args.workers, args.latency_calls,
                       backend=args.backend)
     starts = ", Diffusion Policy's starts" if task == "pusht_state" else ""
@@ -299,11 +305,64 @@ def cmd_compare(args: argparse.Namespace) -> int:
         f"Task {task}, policy `{ckpt.name}`, {args.episodes} episodes (seeds {args.seed_start}.."
         f"{args.seed_start + args.episodes - 1}{starts}), max {default_max_steps(task)} steps. Latency: batch 1, "
         f"{platform.machine()} CPU, 2 threads, network backend {args.backend}, after warm-up. Command: `rtidp compare --episodes {args.episodes}"
-        + "".join(f" --skip '{r}'" for r in args.skip) + "`\n"
+        + (f" --rows {args.rows}" if args.rows else "") + "".join(f" --skip '{r}'" for r in args.skip) + "`\n"
     )
     write_outputs(results, Path(args.out), header)
     print(format_markdown(results))
     print(f"wrote {args.out}/compare.md, compare.json, compare.png")
+    return 0
+
+
+def parse_candidate_lists(text: str) -> tuple[tuple[int, ...], ...]:
+    from rtidp.evaluate.search import parse_candidates
+
+    try:
+        return parse_candidates(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def cmd_search_steps(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from rtidp.evaluate.compare import default_clip_factor
+    from rtidp.evaluate.search import (DEFAULT_CANDIDATES, SearchSettings, default_cache_path, format_search,
+                                       save_search, search_steps)
+    from rtidp.interop import load_policy_any
+    from rtidp.paths import check_writable_file
+    from rtidp.sampling.rti import parse_steps
+
+    ckpt = Path(args.checkpoint)
+    if not ckpt.exists():
+        print(f"error: checkpoint not found: {ckpt}", file=sys.stderr)
+        return 2
+    settings = SearchSettings(str(ckpt), args.candidates or DEFAULT_CANDIDATES, seed_start=args.seed_start,
+                              episodes=args.episodes, tolerance=args.tolerance, max_steps=args.max_steps,
+                              clip_factor=args.clip_factor, n_action_steps=args.n_action_steps, workers=args.workers,
+                              trust_pickle=args.trust_pickle, threads_per_worker=args.threads)  # validated before loading
+    check_writable_file(args.out, "--out")
+    if args.cache:
+        check_writable_file(args.cache, "--cache")
+    policy = load_policy_any(ckpt, args.trust_pickle)
+    n_train = policy.cfg.noise.num_train_timesteps
+    for c in settings.candidates:
+        try:
+            parse_steps(c, n_train)
+        except ValueError as e:
+            raise ValueError(f"--candidates {','.join(map(str, c))}: {e} (the policy has {n_train} train steps)") from None
+    clip = args.clip_factor if args.clip_factor is not None else default_clip_factor(policy.cfg)
+    cache = None if args.no_cache else Path(args.cache or default_cache_path(policy.cfg.task))
+    settings = dataclasses.replace(settings, clip_factor=clip, cache=cache)
+    print(f"DP (DDPM-100, 8 actions) on seeds {args.seed_start}..{args.seed_start + args.episodes - 1}; "
+          f"{len(settings.ordered())} candidates, {f'clip factor {clip:g}' if clip else 'no clip'}; "
+          f"cache {cache or 'in memory only'}", flush=True)
+    result = search_steps(settings, on_result=lambda e: print(
+        f"  {list(e.steps)}: success {e.success:.2f}{' (cached)' if e.from_cache else ''}", flush=True))
+    print(format_search(result))
+    save_search(result, args.out, n_train)
+    clip_flag = f" --clip-factor {clip:g}" if clip else ""
+    print(f"wrote {args.out}: rti_steps {list(result.chosen)}{'' if result.met else ' (target not met)'} "
+          f"(use: rtidp eval --checkpoint {ckpt} --sampler rti --rti-steps-file {args.out}{clip_flag})")
     return 0
 
 
@@ -418,12 +477,37 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--workers", type=int, default=2)
     c.add_argument("--latency-calls", type=int, default=100, help="timed predictions per sampler at batch 1")
     c.add_argument("--rti-steps-file", default="results/rti_steps.json", help="automatic K' from `rtidp tune-k`")
+    c.add_argument("--rows", metavar="FILE.json",
+                   help='rows to compare instead of the defaults: a JSON list of {"name", "sampler": {SamplerSpec '
+                        'fields}, "n_action_steps", optional "checkpoint" (relative to the working folder)}, e.g. '
+                        'configs/compare/pusht_rti_sweep.json')
     c.add_argument("--out", default="results/pusht_compare")
     c.add_argument("--skip", action="append", default=[], metavar="ROW",
                    help="leave out a row by its name, e.g. 'DDPM-100, 1 action' (the slowest: 300 x 100 NFE per episode)")
     c.add_argument("--backend", default="eager", choices=["eager", "jit", "jit-opt", "onnx"],
                    help="network runtime for the latency columns (scores always use eager PyTorch)")
     c.set_defaults(func=cmd_compare)
+
+    ss = sub.add_parser("search-steps", help="smallest RTI step list whose success is within --tolerance of DP's "
+                                              "(bisection over candidates sorted by NFE; evaluations cached)")
+    ss.add_argument("--checkpoint", required=True, help="rtidp .safetensors, diffusion_policy .ckpt or LeRobot folder")
+    ss.add_argument("--trust-pickle", action="store_true", help="diffusion_policy .ckpt: unpickle globals outside the allowlist")
+    ss.add_argument("--candidates", type=parse_candidate_lists, metavar="LISTS",
+                    help="semicolon-separated step lists, e.g. '0;1,0;2,1,0' (default: [K'..0] for K' in 0,1,2,4,6,9,12,15,18)")
+    ss.add_argument("--tolerance", type=float, default=0.05, help="a list meets the target at success >= DP's - tolerance")
+    ss.add_argument("--episodes", type=int, default=50)
+    ss.add_argument("--seed-start", type=int, default=200000, help="tuning seeds (keep them apart from the results' 100000..)")
+    ss.add_argument("--clip-factor", type=float,
+                    help="RTI-clip factor (default: 10 when the policy has discrete dims and no scale_factor, else none)")
+    ss.add_argument("--n-action-steps", type=int, default=1, help="actions executed per RTI prediction")
+    ss.add_argument("--max-steps", type=int, help="episode cap (default: the task's)")
+    ss.add_argument("--workers", type=int, default=2)
+    ss.add_argument("--threads", type=int, help="torch threads per worker (default: cores / workers)")
+    ss.add_argument("--cache", help="record of finished evaluations (default runs/eval_cache/<task>.jsonl)")
+    ss.add_argument("--no-cache", action="store_true", help="run every evaluation again, record nothing")
+    ss.add_argument("--out", default="results/rti_steps_search.json",
+                    help="the chosen list, readable by `rtidp eval --rti-steps-file`, with every evaluation")
+    ss.set_defaults(func=cmd_search_steps)
 
     b = sub.add_parser("bench", help="per-prediction latency of each sampler beside the bare network forward")
     add_checkpoint_args(b)

@@ -9,8 +9,16 @@ from typing import Any
 
 
 def file_digest(path: str | Path) -> str:
-    """Short sha256 of a file: cached results follow a checkpoint's contents, not its name."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+    """Short sha256 of a file: cached results follow a checkpoint's contents, not its name.
+
+    A folder (a LeRobot policy) is digested over its files' relative paths and contents."""
+    p = Path(path)
+    if not p.is_dir():
+        return hashlib.sha256(p.read_bytes()).hexdigest()[:16]
+    h = hashlib.sha256()
+    for f in sorted(x for x in p.rglob("*") if x.is_file()):
+        h.update(f.relative_to(p).as_posix().encode() + b"\0" + hashlib.sha256(f.read_bytes()).digest())
+    return h.hexdigest()[:16]
 
 
 def eval_key(checkpoint: str | Path, *parts: Any) -> str:

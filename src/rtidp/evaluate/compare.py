@@ -7,15 +7,22 @@ rtidp.evaluate.bench at batch 1 on real dataset observations, so both are the pu
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from tqdm import tqdm
 
 from rtidp.evaluate.rollout import EvalConfig, evaluate, group_per_worker
 from rtidp.sampling.factory import SamplerSpec
+from rtidp.sampling.rti import parse_steps
+from rtidp.tasks import PUSHT
+
+if TYPE_CHECKING:
+    from rtidp.config import PolicyConfig
+
+RTI_CLIP_FACTOR = 10.0  # RTI-clip's default: the guess's discrete dims snapped to +-1/10
 
 
 @dataclass(frozen=True)
@@ -28,7 +35,27 @@ class Row:
     checkpoint: str | None = None  # None: the comparison's checkpoint
 
 
-def default_rows(auto_steps: list[int] | None) -> list[Row]:
+def default_clip_factor(cfg: "PolicyConfig") -> float | None:
+    """RTI_CLIP_FACTOR for a policy trained on raw discrete dims (RTI-clip), None otherwise (none, or 'scale')."""
+    return RTI_CLIP_FACTOR if cfg.discrete.dims and not cfg.discrete.scale_factor else None
+
+
+def default_rows(auto_steps: list[int] | None, cfg: "PolicyConfig | None" = None) -> list[Row]:
+    """The rows `rtidp compare` runs without --rows: Push-T's sampler sweep, or DP and RTI [2,1,0] on another task.
+
+    cfg: the compared policy's config (None: Push-T). On another task the RTI rows clip the guess's discrete
+    dims (RTI-clip, factor 10) when the policy has discrete dims and no scale_factor.
+    auto_steps: `rtidp tune-k`'s list, added as one more RTI row.
+    """
+    if cfg is not None and cfg.task != PUSHT:
+        clip = default_clip_factor(cfg)
+        rti = "RTI-clip" if clip else "RTI"
+        rows = [Row("DP (DDPM-100, 8 actions)", SamplerSpec("ddpm"), 8),
+                Row(f"{rti} [2,1,0]", SamplerSpec("rti", rti_steps=(2, 1, 0), clip_factor=clip), 1)]
+        if auto_steps is not None:
+            rows.append(Row(f"{rti} auto K'={auto_steps[0]}",
+                            SamplerSpec("rti", rti_steps=tuple(auto_steps), clip_factor=clip), 1))
+        return rows
     rows = [
         Row("DP (DDPM-100, 8 actions)", SamplerSpec("ddpm"), 8),
         Row("DDPM-100, 1 action", SamplerSpec("ddpm"), 1),
@@ -40,6 +67,130 @@ def default_rows(auto_steps: list[int] | None) -> list[Row]:
     if auto_steps is not None:
         rows.append(Row(f"RTI auto K'={auto_steps[0]}", SamplerSpec("rti", rti_steps=tuple(auto_steps)), 1))
     return rows
+
+
+# ----- rows files (`rtidp compare --rows FILE.json`) -----
+class RowsFileError(ValueError):
+    """A rows file is missing, not JSON, or holds a row with a bad field."""
+
+
+ROW_KEYS = {"name", "sampler", "n_action_steps", "checkpoint"}
+SAMPLER_KEYS = {f.name for f in fields(SamplerSpec)}
+
+
+def row_to_json(row: Row) -> dict[str, Any]:
+    """A row as a rows-file object: {"name", "sampler": {SamplerSpec fields}, "n_action_steps"[, "checkpoint"]}.
+
+    The sampler keeps "kind", RTI's "rti_steps" and the fields that differ from SamplerSpec's defaults (the
+    loader fills those in)."""
+    default = SamplerSpec(row.spec.kind).to_dict()
+    keep = {"kind", "rti_steps"} if row.spec.kind == "rti" else {"kind"}
+    spec = {k: v for k, v in row.spec.to_dict().items() if k in keep or v != default[k]}
+    if "rti_steps" in spec:
+        spec["rti_steps"] = list(spec["rti_steps"])
+    d: dict[str, Any] = {"name": row.name, "sampler": spec, "n_action_steps": row.n_action_steps}
+    if row.checkpoint is not None:
+        d["checkpoint"] = row.checkpoint
+    return d
+
+
+def save_rows(rows: list[Row], path: str | Path) -> None:
+    """Write a rows file, one row per line (load_rows reads it back)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("[\n" + ",\n".join("  " + json.dumps(row_to_json(r)) for r in rows) + "\n]\n")
+
+
+def row_from_json(obj: Any, where: str) -> Row:
+    """One row from its rows-file object; `where` names it in errors (e.g. "rows.json: row 3")."""
+
+    def bad(name: str, msg: str) -> RowsFileError:
+        return RowsFileError(f"{where}: field {name!r} {msg}")
+
+    if not isinstance(obj, dict):
+        raise RowsFileError(f"{where}: expected an object with name, sampler, n_action_steps, got {obj!r}")
+    name = obj.get("name")
+    if not isinstance(name, str) or not name.strip():
+        raise bad("name", f"must be a non-empty string, got {name!r}")
+    where = f"{where} ({name!r})"
+    if unknown := sorted(set(obj) - ROW_KEYS):
+        raise RowsFileError(f"{where}: unknown field(s) {unknown}; expected {sorted(ROW_KEYS)}")
+    sampler = obj.get("sampler")
+    if not isinstance(sampler, dict):
+        raise bad("sampler", f"must be an object of SamplerSpec fields {sorted(SAMPLER_KEYS)}, got {sampler!r}")
+    if unknown := sorted(set(sampler) - SAMPLER_KEYS):
+        raise RowsFileError(f"{where}: unknown field(s) {['sampler.' + k for k in unknown]}; "
+                            f"expected {sorted(SAMPLER_KEYS)}")
+    if "kind" not in sampler:
+        raise bad("sampler.kind", "is missing (ddpm, ddim or rti)")
+    spec_kw = dict(sampler)
+    if "rti_steps" in spec_kw:
+        steps = spec_kw["rti_steps"]
+        if not isinstance(steps, list):
+            raise bad("sampler.rti_steps", f"must be a list of integers like [2, 1, 0], got {steps!r}")
+        try:
+            spec_kw["rti_steps"] = tuple(parse_steps(steps, 2**31))  # the policy's bound: check_rows
+        except (TypeError, ValueError) as e:
+            raise bad("sampler.rti_steps", f"is invalid: {e}") from None
+    for key in ("kind", "guess", "step_kind", "first_kind"):
+        if key in spec_kw and not isinstance(spec_kw[key], str):
+            raise bad(f"sampler.{key}", f"must be a string, got {spec_kw[key]!r}")
+    try:
+        spec = SamplerSpec(**spec_kw)
+    except ValueError as e:
+        raise RowsFileError(f"{where}: field 'sampler': {e}") from None
+    n = obj.get("n_action_steps")
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise bad("n_action_steps", f"must be an integer >= 1, got {n!r}")
+    ckpt = obj.get("checkpoint")
+    if ckpt is not None and (not isinstance(ckpt, str) or not ckpt.strip()):
+        raise bad("checkpoint", f"must be a non-empty path string or absent, got {ckpt!r}")
+    return Row(name, spec, n, ckpt)
+
+
+def rows_from_json(data: Any, source: str = "rows") -> list[Row]:
+    """Rows from a parsed rows file: a non-empty JSON list of row objects with distinct names."""
+    if not isinstance(data, list) or not data:
+        raise RowsFileError(f"{source}: expected a non-empty JSON list of rows, got {type(data).__name__}")
+    rows = [row_from_json(obj, f"{source}: row {i}") for i, obj in enumerate(data)]
+    seen: set[str] = set()
+    for i, r in enumerate(rows):
+        if r.name in seen:
+            raise RowsFileError(f"{source}: row {i} ({r.name!r}): field 'name' repeats an earlier row's name")
+        seen.add(r.name)
+    return rows
+
+
+def check_rows(rows: list[Row], checkpoint: str, trust_pickle: bool = False, loaded: dict[str, Any] | None = None) -> None:
+    """Every row's checkpoint exists and its sampler and action slice suit its policy: checked before any rollout.
+
+    loaded: policies already loaded, by checkpoint path (not loaded again)."""
+    from rtidp.control.controller import RTIController
+    from rtidp.interop import load_policy_any
+
+    policies: dict[str, Any] = dict(loaded or {})
+    for r in rows:
+        ckpt = r.checkpoint or checkpoint
+        if not Path(ckpt).exists():
+            raise RowsFileError(f"row {r.name!r}: checkpoint not found: {ckpt}")
+        if ckpt not in policies:
+            policies[ckpt] = load_policy_any(ckpt, trust_pickle)
+        try:
+            RTIController.from_policy(policies[ckpt], r.spec, r.n_action_steps)
+        except ValueError as e:
+            raise RowsFileError(f"row {r.name!r} does not suit its policy {ckpt}: {e}") from None
+
+
+def load_rows(path: str | Path) -> list[Row]:
+    """The rows of a rows file (see row_to_json for one row's format)."""
+    path = Path(path)
+    if not path.is_file():
+        raise RowsFileError(f"rows file not found: {path}")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise RowsFileError(f"{path}: not valid JSON: {e}") from None
+    return rows_from_json(data, str(path))
 
 
 def observation_sample(checkpoint: str, n: int = 256, seed: int = 0) -> torch.Tensor:

@@ -79,7 +79,7 @@ def group_per_worker(n_episodes: int, workers: int) -> int:
 
 
 class EpisodeObserver(Protocol):
-    """Watches the episodes of run_group, for diagnostics beyond score and length (e.g. scripts/can_failure_modes.py)."""
+    """Watches the episodes of run_group, for diagnostics beyond score and length (e.g. rtidp.evaluate.diagnostics.CanTrace)."""
 
     def start(self, i: int, obs: np.ndarray) -> None: ...  # episode i's first observation
     def step(self, i: int, action: np.ndarray, obs: np.ndarray) -> None: ...  # one executed action, the obs after it

@@ -1,0 +1,277 @@
+"""Step-list search: the smallest RTI step list (by NFE) whose closed-loop success is within a tolerance of DP's.
+
+Each candidate costs a full evaluation (minutes on a robosuite task), so the candidates, sorted by NFE
+(= list length), are bisected on the assumption that success grows with the list: a list that meets the
+target sends the search down, one that fails sends it up and nothing below it is tried again. Every
+finished evaluation, DP's included, is stored in an EvalCache keyed by the checkpoint's digest, the
+sampler and the seeds, so an interrupted search resumes where it stopped. The evaluation function is
+injectable (default: rtidp.evaluate.rollout.evaluate), which is how the bisection is unit-tested.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from rtidp.evaluate.cache import EvalCache, eval_key
+from rtidp.evaluate.results import EvalSummary
+from rtidp.evaluate.rollout import EvalConfig, evaluate, group_per_worker
+from rtidp.sampling.factory import SamplerSpec
+from rtidp.sampling.rti import parse_steps
+
+DEFAULT_KS = (0, 1, 2, 4, 6, 9, 12, 15, 18)  # candidate K': lists [K'..0]
+DP_SPEC = SamplerSpec("ddpm")  # the reference: DDPM-100 ...
+DP_ACTIONS = 8  # ... executing 8 actions per prediction
+MET_EPS = 1e-9  # success rates are ratios of episode counts: compare with a little slack
+
+Evaluator = Callable[[EvalConfig], EvalSummary]
+StepList = tuple[int, ...]
+
+
+def quiet_evaluate(cfg: EvalConfig) -> EvalSummary:
+    """rtidp.evaluate.rollout.evaluate without its progress bar (the default evaluator)."""
+    return evaluate(cfg, progress=False)
+
+
+def lists_from_ks(ks: tuple[int, ...] | list[int]) -> tuple[StepList, ...]:
+    """[K'..0] for every K' in `ks`."""
+    return tuple(tuple(range(int(k), -1, -1)) for k in ks)
+
+
+DEFAULT_CANDIDATES = lists_from_ks(DEFAULT_KS)
+
+
+def parse_candidates(text: str) -> tuple[StepList, ...]:
+    """'0;1,0;2,1,0' -> ((0,), (1, 0), (2, 1, 0)): semicolon-separated lists of comma-separated timesteps."""
+    out = []
+    for part in text.split(";"):
+        if not part.strip():
+            continue
+        try:
+            steps = [int(x) for x in part.split(",") if x.strip()]
+        except ValueError:
+            raise ValueError(f"candidate {part.strip()!r} is not a comma-separated list of integers") from None
+        out.append(tuple(parse_steps(steps, max(steps, default=0) + 1)))
+    if not out:
+        raise ValueError(f"no candidate step list in {text!r}; expected e.g. '0;1,0;2,1,0'")
+    return tuple(out)
+
+
+def format_steps(steps: StepList) -> str:
+    """'2,1,0' (the --rti-steps form), or '18..0' for long consecutive lists."""
+    if len(steps) > 3 and list(steps) == list(range(steps[0], -1, -1)):
+        return f"{steps[0]}..0"
+    return ",".join(map(str, steps))
+
+
+def default_cache_path(task: str) -> Path:
+    """runs/eval_cache/<task>.jsonl, with robomimic tasks named as scripts/robomimic_compare.py names them (lift, can)."""
+    return Path("runs") / "eval_cache" / f"{task.removesuffix('_lowdim')}.jsonl"
+
+
+@dataclass(frozen=True)
+class SearchSettings:
+    """What to search: one policy, its candidate step lists and the seeds every candidate and DP are scored on."""
+
+    checkpoint: str
+    candidates: tuple[StepList, ...] = DEFAULT_CANDIDATES
+    seed_start: int = 200000  # tuning seeds, disjoint from the results' 100000..
+    episodes: int = 50
+    tolerance: float = 0.05  # a list meets the target when its success >= DP's - tolerance
+    max_steps: int | None = None  # episode cap (None: the task's)
+    clip_factor: float | None = None  # RTI-clip's snap of the guess's discrete dims (None: no clip)
+    n_action_steps: int = 1  # actions per RTI prediction
+    workers: int = 2
+    cache: Path | None = None  # JSON-lines record of finished evaluations (None: in memory only)
+    trust_pickle: bool = False
+    threads_per_worker: int | None = None  # torch threads per worker (None: cores / workers); not part of the key
+
+    def __post_init__(self) -> None:
+        lists = []
+        for c in self.candidates:
+            try:
+                lists.append(tuple(parse_steps(list(c), max(c, default=0) + 1)))
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"candidate step list {list(c)!r}: {e}") from None
+        if not lists:
+            raise ValueError("candidates: give at least one step list")
+        object.__setattr__(self, "candidates", tuple(lists))
+        if self.cache is not None:
+            object.__setattr__(self, "cache", Path(self.cache))
+        for name, low in (("episodes", 1), ("seed_start", 0), ("n_action_steps", 1), ("workers", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ValueError(f"{name} (--{name.replace('_', '-')}) must be an integer >= {low}, got {v!r}")
+        for name, flag in (("max_steps", "--max-steps"), ("threads_per_worker", "--threads")):
+            m = getattr(self, name)
+            if m is not None and (isinstance(m, bool) or not isinstance(m, int) or m < 1):
+                raise ValueError(f"{name} ({flag}) must be an integer >= 1, got {m!r}")
+        t = self.tolerance
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t) or t < 0:
+            raise ValueError(f"tolerance (--tolerance) must be a finite number >= 0, got {t!r}")
+        c = self.clip_factor
+        if c is not None and (isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c) or c <= 0):
+            raise ValueError(f"clip_factor (--clip-factor) must be a positive number, got {c!r}")
+
+    def ordered(self) -> tuple[StepList, ...]:
+        """The distinct candidates sorted by NFE (list length), ties by the lists themselves."""
+        return tuple(sorted(set(self.candidates), key=lambda s: (len(s), s)))
+
+    def rti_spec(self, steps: StepList) -> SamplerSpec:
+        return SamplerSpec("rti", rti_steps=tuple(steps), clip_factor=self.clip_factor)
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """One finished evaluation, fresh or read back from the cache."""
+
+    checkpoint: str
+    sampler: SamplerSpec
+    n_action_steps: int
+    success: float
+    nfe: float | None
+    mean_steps: float  # env steps per episode
+    wall_s: float | None
+    from_cache: bool = False
+
+    @property
+    def steps(self) -> StepList:
+        return tuple(self.sampler.rti_steps)
+
+    def record(self) -> dict[str, Any]:
+        """The cache's record (the format scripts/robomimic_compare.py has always stored)."""
+        return {"sampler": self.sampler.label, "spec": self.sampler.to_dict(), "checkpoint": self.checkpoint,
+                "n_action_steps": self.n_action_steps, "success_rate": self.success, "nfe": self.nfe,
+                "wall_s": self.wall_s, "mean_steps": self.mean_steps}
+
+    @classmethod
+    def from_record(cls, r: dict[str, Any], from_cache: bool = True) -> "Evaluation":
+        spec = dict(r["spec"])
+        spec["rti_steps"] = tuple(spec.get("rti_steps", (2, 1, 0)))
+        return cls(r["checkpoint"], SamplerSpec(**spec), int(r["n_action_steps"]), float(r["success_rate"]),
+                   r.get("nfe"), float(r["mean_steps"]), r.get("wall_s"), from_cache)
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """The chosen list, whether it met the target, and every evaluation the search made (sorted by NFE)."""
+
+    chosen: StepList
+    met: bool
+    evaluated: tuple[Evaluation, ...]
+    dp: Evaluation
+    target: float
+    settings: SearchSettings
+    candidates: tuple[StepList, ...] = field(default=())
+
+    def to_json(self) -> dict[str, Any]:
+        s = self.settings
+        return {
+            "rti_steps": list(self.chosen), "met": self.met, "target": self.target, "tolerance": s.tolerance,
+            "clip_factor": s.clip_factor, "n_action_steps": s.n_action_steps, "checkpoint": s.checkpoint,
+            "seed_start": s.seed_start, "episodes": s.episodes, "max_steps": s.max_steps,
+            "candidates": [list(c) for c in self.candidates], "dp": self.dp.record(),
+            "evaluated": [{"rti_steps": list(e.steps), "success_rate": e.success, "nfe": e.nfe,
+                           "mean_steps": e.mean_steps, "from_cache": e.from_cache} for e in self.evaluated],
+        }
+
+
+def evaluation_key(checkpoint: str, spec: SamplerSpec, n_action_steps: int, episodes: int, seed_start: int,
+                   max_steps: int | None) -> str:
+    """The cache key (unchanged from scripts/robomimic_compare.py, so its caches resume)."""
+    return eval_key(checkpoint, spec.to_dict(), n_action_steps, episodes, seed_start, max_steps)
+
+
+def evaluate_cached(settings: SearchSettings, checkpoint: str, spec: SamplerSpec, n_action_steps: int,
+                    cache: EvalCache, evaluator: Evaluator = quiet_evaluate) -> Evaluation:
+    """One evaluation on the settings' seeds, from the cache if it was run before, else run and recorded."""
+    key = evaluation_key(checkpoint, spec, n_action_steps, settings.episodes, settings.seed_start, settings.max_steps)
+    if (hit := cache.get(key)) is not None:
+        return Evaluation.from_record(hit, from_cache=True)
+    cfg = EvalConfig(checkpoint=checkpoint, sampler=spec, n_episodes=settings.episodes, seed_start=settings.seed_start,
+                     n_action_steps=n_action_steps, workers=settings.workers,
+                     batch=group_per_worker(settings.episodes, settings.workers), max_steps=settings.max_steps,
+                     trust_pickle=settings.trust_pickle, threads_per_worker=settings.threads_per_worker)
+    s = evaluator(cfg)
+    ev = Evaluation(checkpoint, spec, n_action_steps, s.success_rate, s.nfe_per_prediction, s.mean_steps,
+                    s.eval_wall_time_s, from_cache=False)
+    cache.put(key, ev.record())
+    return ev
+
+
+def dp_reference(settings: SearchSettings, evaluator: Evaluator = quiet_evaluate,
+                 checkpoint: str | None = None) -> Evaluation:
+    """DP's (DDPM-100, 8 actions) success on the settings' seeds; `checkpoint` defaults to the settings'."""
+    return evaluate_cached(settings, checkpoint or settings.checkpoint, DP_SPEC, DP_ACTIONS, EvalCache(settings.cache),
+                           evaluator)
+
+
+def search_steps(settings: SearchSettings, evaluator: Evaluator = quiet_evaluate, dp: Evaluation | None = None,
+                 on_result: Callable[[Evaluation], None] | None = None) -> SearchResult:
+    """Bisect the candidates (sorted by NFE) for the smallest one whose success >= DP's - tolerance.
+
+    dp: the reference (default: DP on the settings' checkpoint, evaluated or cached first).
+    on_result: called with each candidate's evaluation as it finishes (progress output).
+    If no candidate meets the target, the best one tried is chosen (ties: the shorter) and `met` is False.
+    """
+    dp = dp or dp_reference(settings, evaluator)
+    target = dp.success - settings.tolerance
+    lists = settings.ordered()
+    cache = EvalCache(settings.cache)
+    tried: list[Evaluation] = []
+    lo, hi, first_met = 0, len(lists) - 1, None
+    while lo <= hi:
+        mid = (lo + hi) // 2
+        ev = evaluate_cached(settings, settings.checkpoint, settings.rti_spec(lists[mid]), settings.n_action_steps,
+                             cache, evaluator)
+        tried.append(ev)
+        if on_result is not None:
+            on_result(ev)
+        if ev.success >= target - MET_EPS:
+            first_met, hi = mid, mid - 1
+        else:
+            lo = mid + 1
+    tried.sort(key=lambda e: len(e.steps))
+    if first_met is not None:
+        chosen = lists[first_met]
+    else:
+        chosen = max(tried, key=lambda e: (e.success, -len(e.steps))).steps
+    return SearchResult(chosen, first_met is not None, tuple(tried), dp, target, settings, lists)
+
+
+def cached_candidates(settings: SearchSettings) -> list[Evaluation]:
+    """The candidates already evaluated in the cache (sorted by NFE), without running anything."""
+    cache = EvalCache(settings.cache)
+    out = []
+    for steps in settings.ordered():
+        key = evaluation_key(settings.checkpoint, settings.rti_spec(steps), settings.n_action_steps, settings.episodes,
+                             settings.seed_start, settings.max_steps)
+        if (hit := cache.get(key)) is not None:
+            out.append(Evaluation.from_record(hit))
+    return out
+
+
+def format_search(result: SearchResult) -> str:
+    """A markdown table of one search: every list evaluated, its NFE, success and episode length."""
+    s = result.settings
+    lines = [f"Step-list search, `{s.checkpoint}`, seeds {s.seed_start}..{s.seed_start + s.episodes - 1} "
+             f"({s.episodes} episodes): DP (DDPM-100, 8 actions) success {result.dp.success:.2f}, "
+             f"target >= {result.target:.2f}", "",
+             "| steps | NFE | success | steps/episode | from cache | chosen |", "|---|---:|---:|---:|---|---|"]
+    for e in result.evaluated:
+        lines.append(f"| {list(e.steps)} | {len(e.steps)} | {e.success:.2f} | {e.mean_steps:.1f} | "
+                     f"{'yes' if e.from_cache else ''} | {'**yes**' if e.steps == result.chosen else ''} |")
+    if not result.met:
+        lines.append(f"\nNo candidate reached the target; the best one tried, {list(result.chosen)}, is kept.")
+    return "\n".join(lines) + "\n"
+
+
+def save_search(result: SearchResult, path: str | Path, num_train_timesteps: int) -> None:
+    """Write the result as JSON that rtidp.theory.tune.load_steps (`rtidp eval --rti-steps-file`) reads."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {**result.to_json(), "num_train_timesteps": int(num_train_timesteps)}
+    path.write_text(json.dumps(payload, indent=2) + "\n")
