@@ -48,6 +48,17 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def write_json(path: str | None, payload: object) -> None:
+    """Write a command's --json result (nothing when no path was given; its writability was checked up front)."""
+    import json
+
+    if not path:
+        return
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(payload, indent=2) + "\n")
+    print(f"wrote {path}")
+
+
 def check_positive(**values: int) -> None:
     """Each named CLI integer is >= 1 (named as its --flag in the error)."""
     for name, v in values.items():
@@ -158,7 +169,6 @@ def add_sampler_args(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    import json
 
     from rtidp.evaluate.metrics import format_summary
     from rtidp.evaluate.rollout import EvalConfig, evaluate
@@ -190,15 +200,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
         check_writable_dir(args.video, "--video")
     summary = evaluate(cfg)
     print(format_summary(summary))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(summary.to_json(), indent=2) + "\n")
-        print(f"wrote {args.json}")
+    write_json(args.json, summary.to_json())
     return 0
 
 
 def cmd_demos(args: argparse.Namespace) -> int:
-    import json
 
     from rtidp.envs.demos import collect_to_file
 
@@ -218,10 +224,7 @@ def cmd_demos(args: argparse.Namespace) -> int:
     d = stats.as_dict()
     print(f"{args.task}: kept {d['succeeded']} of {d['attempted']} expert episodes (success rate {d['success_rate']:.3f}), "
           f"mean length {d['mean_length']} steps, {d['episodes_per_s']} episodes/s over {d['wall_s']} s; wrote {out}")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"task": args.task, "out": str(out), "workers": args.workers,
-                                               "seed_start": args.seed_start, **d}, indent=2) + "\n")
+    write_json(args.json, {"task": args.task, "out": str(out), "workers": args.workers, "seed_start": args.seed_start, **d})
     return 0
 
 
@@ -367,7 +370,6 @@ def cmd_search_steps(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    import json
 
     import torch
 
@@ -401,10 +403,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     print(f"{ckpt.name}, {args.threads} threads, {args.calls} timed calls after {args.warmup} warm-up; "
           "speed-up relative to the first sampler (DDPM-100) at the same batch and backend")
     print(format_bench(rows))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")
-        print(f"wrote {args.json}")
+    write_json(args.json, rows)
     return 0
 
 
