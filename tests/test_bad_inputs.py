@@ -55,6 +55,7 @@ def _tree(path: Path) -> dict[str, str]:
 
 @pytest.mark.parametrize("args, message", [
     (["--sampler", "rti", "--rti-steps", "1,2,0"], "strictly descending"),
+    (["--sampler", "rti", "--rti-steps", ","], "RTI step list is empty"),
     (["--sampler", "rti", "--n-action-steps", "-1"], "n_action_steps"),
     (["--n-action-steps", "0"], "n_action_steps"),
     (["--sampler", "ddim", "--num-inference-steps", "0"], "num_inference_steps must be a positive integer"),
@@ -150,6 +151,21 @@ def test_train_refuses_to_overwrite_a_run(capsys, tmp_path):
     assert rc == 2 and "not found" in err and _tree(run) == before
     rc, err = _run(capsys, "train", "--config", cfg, "--out", run, "--max-steps", "0")
     assert rc == 2 and "--max-steps must be >= 1" in err
+    other = tmp_path / "other"
+    Trainer(tiny_config(max_steps=5, checkpoint_every=5), other, data=synthetic_dataset(n_episodes=2)).run(progress=False)
+    rc, err = _run(capsys, "train", "--config", cfg, "--out", run, "--resume", other / "latest.safetensors")
+    assert rc == 2 and "already holds a run" in err and _tree(run) == before  # resuming another run into this one
+
+
+def test_overwrite_clears_the_old_runs_files(tmp_path):
+    from rtidp.train.loop import clear_run, existing_run_files
+
+    run = tmp_path / "run"
+    Trainer(tiny_config(max_steps=10, checkpoint_every=5, snapshot_every=5), run,
+            data=synthetic_dataset(n_episodes=2)).run(progress=False)
+    assert existing_run_files(run) and list((run / "snapshots").glob("*.safetensors"))
+    clear_run(run)
+    assert not existing_run_files(run) and not list((run / "snapshots").glob("*.safetensors"))
 
 
 def test_interrupted_saves_are_cleaned_and_the_snapshot_remade(tmp_path):

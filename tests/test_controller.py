@@ -163,6 +163,10 @@ def test_user_eps_network_and_diffusers_scheduler_objects(policy):
     assert c.last_nfe == 5
     c.select_action(_obs(1))
     assert c.last_nfe == 3
+    from diffusers import EulerDiscreteScheduler
+
+    with pytest.raises(TypeError, match="DDPMScheduler / DDIMScheduler"):
+        make(EulerDiscreteScheduler(num_train_timesteps=100))
 
 
 def test_dtype_follows_the_inputs(policy):
@@ -194,3 +198,20 @@ def test_bad_inputs_are_named(policy):
     broken.action_normalizer.scale.zero_()
     with pytest.raises(FloatingPointError, match="zero scale"):
         RTIController.from_policy(broken, SamplerSpec("ddim", 2)).select_action(_obs(1))
+
+
+def test_predict_from_a_longer_window_uses_the_newest_steps_and_returns_a_copy(policy):
+    net = policy.model
+
+    def make():
+        return RTIController(net, NoiseConfig(), n_obs_steps=2, horizon=16, action_dim=2, steps=(2, 1, 0),
+                             generator=torch.Generator().manual_seed(0))
+
+    window = torch.rand(2, 4, 20)
+    a, b = make(), make()
+    out = a.predict(window)
+    assert torch.equal(out, b.predict(window[:, -2:]))
+    kept = out.clone()
+    a.reset(torch.tensor([True, False]))
+    a.select_action(window[:, -1])  # env 0 predicts alone: the earlier result must not change under the caller
+    assert torch.equal(out, kept)

@@ -202,6 +202,35 @@ def test_unsupported_checkpoints_are_named(tmp_path, edit, message):
         load_policy_any(_with_cfg(tmp_path, edit))
 
 
+def test_ddim_policy_keeps_all_steps_and_tune_k_refuses_inpainting(tmp_path, capsys):
+    ddim = _with_cfg(tmp_path, lambda c: c["policy"].update(
+        noise_scheduler={**c["policy"]["noise_scheduler"], "_target_": "diffusers.schedulers.scheduling_ddim.DDIMScheduler"},
+        num_inference_steps=16))
+    assert load_dp_checkpoint(ddim).cfg.noise.num_inference_steps is None  # not a strided DDPM-16
+    assert load_dp_checkpoint(_ckpt("global")).cfg.noise.num_inference_steps == 100
+    assert main(["tune-k", "--checkpoint", str(_ckpt("inpaint")), "--out", str(tmp_path / "k.json")]) == 2
+    assert "does not support obs-inpainting" in capsys.readouterr().err
+
+
+def test_allowlisted_functions_cannot_be_modified_by_a_pickle(tmp_path):
+    """BUILD on an allowlisted function only reaches a per-load wrapper, never torch's own function."""
+    import pickle as pk
+
+    import torch._utils as tu
+
+    before = tu._rebuild_tensor_v2.__dict__.copy()
+    evil = b"\x80\x02ctorch._utils\n_rebuild_tensor_v2\n}X\x06\x00\x00\x00markedK\x01sb."
+    from rtidp.interop.safe_pickle import pickle_module
+
+    pk_mod = pickle_module("test")
+    import io
+
+    out = pk_mod.Unpickler(io.BytesIO(evil)).load()
+    assert getattr(out, "marked", None) == 1 and tu._rebuild_tensor_v2.__dict__ == before
+    assert not hasattr(tu._rebuild_tensor_v2, "marked")
+    del pk
+
+
 def test_corrupt_and_missing_ckpt(tmp_path):
     with pytest.raises(CheckpointError, match="not found"):
         load_dp_checkpoint(tmp_path / "nope.ckpt")
@@ -209,4 +238,8 @@ def test_corrupt_and_missing_ckpt(tmp_path):
     cut.write_bytes(_ckpt("global").read_bytes()[:100_000])
     with pytest.raises(CheckpointError, match="truncated or corrupt"):
         load_dp_checkpoint(cut)
+    text = tmp_path / "text.ckpt"
+    text.write_text("hello\n")  # not a zip: torch falls back to its legacy unpickler
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        load_dp_checkpoint(text)
     assert issubclass(UnsupportedPolicyError, CheckpointError)

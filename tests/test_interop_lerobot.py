@@ -118,7 +118,6 @@ def _edited(tmp_path, edit):
 @pytest.mark.parametrize("edit, message", [
     (lambda c: c["input_features"].update({"observation.images.top": {"type": "VISUAL", "shape": [3, 96, 96]}}), "RGB encoder"),
     (lambda c: c.update(type="act"), "'diffusion'"),
-    (lambda c: c.update(n_groups=4), "n_groups"),
     (lambda c: c.update(down_dims=[32, 64, 256]), "does not match|shape"),
 ])
 def test_unsupported_folders_are_named(tmp_path, edit, message):

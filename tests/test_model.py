@@ -61,3 +61,9 @@ def test_scheduler_configuration():
     f = lambda t: torch.cos(torch.tensor((t / T + sft) / (1 + sft) * torch.pi / 2, dtype=torch.float64)) ** 2
     betas = torch.tensor([min(1 - f(i + 1) / f(i), 0.999) for i in range(T)])
     torch.testing.assert_close(s.betas.double(), betas, rtol=1e-5, atol=1e-7)
+
+
+def test_final_block_has_eight_groups_whatever_n_groups():
+    """diffusion_policy and LeRobot build the final Conv1dBlock with its default 8 groups."""
+    m = ConditionalUnet1D(input_dim=2, global_cond_dim=4, down_dims=(16, 32), n_groups=4, diffusion_step_embed_dim=8)
+    assert m.final_conv[0].block[1].num_groups == 8 and m.down_modules[0][0].blocks[0].block[1].num_groups == 4

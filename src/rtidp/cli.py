@@ -30,9 +30,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     out = Path(args.out or Path("runs") / Path(args.config).stem)
     check_writable_dir(out, "--out")
     found = existing_run_files(out)
-    if found and not args.resume and not args.overwrite:
+    resuming_here = bool(args.resume) and Path(args.resume).resolve().parent == out.resolve()
+    if found and not resuming_here and not args.overwrite:
         raise FileExistsError(f"{out} already holds a run ({', '.join(found)}); pass --resume {out}/latest.safetensors "
-                              "to continue it or --overwrite to replace it")
+                              "to continue it, --out a new folder, or --overwrite to replace it")
+    if found and args.overwrite and not resuming_here:
+        from rtidp.train.loop import clear_run
+
+        clear_run(out)  # the old run's files and snapshots go, so none is mistaken for the new run's
     if args.resume and not Path(args.resume).is_file():
         raise FileNotFoundError(f"--resume: training checkpoint not found: {args.resume}")
     trainer = Trainer(cfg, out)
@@ -137,7 +142,7 @@ def sampler_spec(args: argparse.Namespace) -> "SamplerSpec":
     given = [flag for name, flag in RTI_ONLY.items() if getattr(args, name) is not None]
     if args.sampler != "rti" and given:
         raise ValueError(f"{', '.join(given)} only apply to --sampler rti (got --sampler {args.sampler})")
-    steps = args.rti_steps or (2, 1, 0)
+    steps = (2, 1, 0) if args.rti_steps is None else args.rti_steps
     if args.rti_steps_file:
         if args.rti_steps:
             raise ValueError("give --rti-steps or --rti-steps-file, not both")
@@ -158,9 +163,9 @@ def sampler_spec(args: argparse.Namespace) -> "SamplerSpec":
 def add_sampler_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sampler", default="ddpm", choices=["ddpm", "ddim", "rti"])
     p.add_argument("--num-inference-steps", type=int,
-                   help="denoising steps of ddpm/ddim, or of RTI's first prediction (default: all 100 DDPM steps)")
+                   help="denoising steps of ddpm/ddim, or of RTI's first prediction (default: the policy's own, else all train steps)")
     p.add_argument("--rti-steps", type=parse_int_list, help="RTI warm-start timesteps (default 2,1,0)")
-    p.add_argument("--rti-steps-file", help="JSON written by `rtidp tune-k` (overrides --rti-steps)")
+    p.add_argument("--rti-steps-file", help="JSON written by `rtidp tune-k` or `rtidp search-steps` (instead of --rti-steps)")
     p.add_argument("--guess", choices=["raw", "renoise"], help="RTI: use the shifted chunk as is (default), or re-noise it to K'")
     p.add_argument("--step-kind", choices=["ddpm", "ddim"], help="RTI: scheduler of the warm steps (default ddpm)")
     p.add_argument("--first-kind", choices=["ddpm", "ddim"],
@@ -183,7 +188,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         n_episodes=args.episodes,
         seed_start=args.seed_start,
         max_steps=args.max_steps,
-        n_action_steps=args.n_action_steps if args.n_action_steps is not None else (1 if spec.kind == "rti" else 8),
+        n_action_steps=args.n_action_steps,  # None: 1 for RTI, else the policy's own (8 for DP's Push-T)
         workers=args.workers,
         batch=args.batch,
         start=args.start,
@@ -302,7 +307,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     check_rows(rows, str(ckpt), args.trust_pickle, loaded={str(ckpt): policy})
     task = policy_cfg.task
     results = compare(str(ckpt), rows, args.episodes, args.seed_start, args.workers, args.latency_calls,
-                      backend=args.backend)
+                      backend=args.backend, trust_pickle=args.trust_pickle)
     starts = ", Diffusion Policy's starts" if task == "pusht_state" else ""
     header = (
         f"Task {task}, policy `{ckpt.name}`, {args.episodes} episodes (seeds {args.seed_start}.."
@@ -396,7 +401,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     policy = load_policy_any(ckpt, args.trust_pickle)
     specs = [SamplerSpec("ddpm"), SamplerSpec("ddim", 3), SamplerSpec("rti", rti_steps=(2, 1, 0)),
              SamplerSpec("rti", rti_steps=(3, 1, 0))]
-    obs = observation_sample(str(ckpt))
+    obs = observation_sample(policy)
     rows = []
     for backend in args.backend:
         rows += bench(policy, specs, batches=args.batch, backend=backend, n_calls=args.calls, warmup=args.warmup, obs=obs)
@@ -424,7 +429,7 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("eval", help="evaluate a policy in the simulator")
     add_checkpoint_args(e)
     add_sampler_args(e)
-    e.add_argument("--n-action-steps", type=int, help="actions executed per prediction (default 8; RTI 1)")
+    e.add_argument("--n-action-steps", type=int, help="actions executed per prediction (default: RTI 1, else the policy's own, e.g. 8)")
     e.add_argument("--episodes", type=int, default=50)
     e.add_argument("--seed-start", type=int, default=100000)
     e.add_argument("--max-steps", type=int, help="episode cap in env steps (default: the task's, Push-T 300, Lift/Can 400)")

@@ -108,6 +108,8 @@ class ModelConfig:
         _require(self.diffusion_step_embed_dim % 2 == 0, "model.diffusion_step_embed_dim", "must be even", self.diffusion_step_embed_dim)
         _require(len(self.down_dims) >= 1 and all(_is_int(d) and d >= 1 for d in self.down_dims), "model.down_dims",
                  "must be a non-empty list of positive integers", self.down_dims)
+        _require(_is_int(self.down_dims[0]) and self.down_dims[0] % 8 == 0, "model.down_dims",
+                 "must start with a multiple of 8 (the final conv block has 8 GroupNorm groups)", self.down_dims)
         bad = [d for d in self.down_dims if _is_int(d) and d % self.n_groups]
         _require(not bad, "model.down_dims", f"must all be divisible by model.n_groups ({self.n_groups}) for GroupNorm", self.down_dims)
 

@@ -27,10 +27,6 @@ if TYPE_CHECKING:
     from rtidp.sampling.factory import SamplerSpec
 
 
-def _flatten(window: torch.Tensor) -> torch.Tensor:
-    return window.reshape(window.shape[0], -1)
-
-
 def _identity(chunk: torch.Tensor) -> torch.Tensor:
     return chunk
 
@@ -82,7 +78,7 @@ class RTIController:
     ) -> None:
         if isinstance(schedule, DDIMScheduler) and first_kind is None:
             first_kind = "ddim"
-            first_steps = first_steps or schedule.num_inference_steps
+            first_steps = schedule.num_inference_steps if first_steps is None else first_steps
         full = FullSampler(schedule, first_kind or "ddpm", first_steps)
         warm = None if steps is None else WarmStart(schedule, steps, guess, step_kind, discrete_dims, clip_factor)
         self._setup(eps, full, warm, n_obs_steps, horizon, action_dim, n_action_steps, obs_to_cond,
@@ -105,11 +101,15 @@ class RTIController:
                 f"horizon {self.horizon} (at most {self.horizon - self.action_start})"
             )
         self.obs_dim = obs_dim
-        self.obs_to_cond = obs_to_cond or _flatten
+        self.obs_to_cond = obs_to_cond or self._flatten_newest
         self.chunk_to_action = chunk_to_action or _identity
         self.generator = generator
         self.window = ObsWindow(self.n_obs_steps)
         self.reset()
+
+    def _flatten_newest(self, window: torch.Tensor) -> torch.Tensor:
+        """The default conditioning: the newest To observations, flattened to (B, To * O)."""
+        return window[:, window.shape[1] - self.n_obs_steps :].reshape(window.shape[0], -1)
 
     @classmethod
     def from_policy(
@@ -151,7 +151,7 @@ class RTIController:
             self.queue: torch.Tensor | None = None  # (B, n_action_steps, A) executable actions
             self.queue_pos: torch.Tensor | None = None  # (B,) next queued action (n_action_steps: empty)
             self.last_predicted: torch.Tensor | None = None  # (B,) bool: who predicted in the last call
-            self.last_chunk: torch.Tensor | None = None
+            self.last_chunk: torch.Tensor | None = None  # raw chunks of the envs in last_predicted (in their order)
             self.last_nfe = 0.0  # network evaluations per predicting env in the last call
             return
         m = self._mask(mask)
@@ -220,7 +220,7 @@ class RTIController:
         self._ensure_state(window[:, -1])
         self._predict(window, torch.ones(window.shape[0], dtype=torch.bool, device=window.device))
         self.queue_pos = torch.full_like(self.queue_pos, self.n_action_steps)  # type: ignore[arg-type]
-        return self.queue  # type: ignore[return-value]
+        return self.queue.clone()  # type: ignore[union-attr]  # never a view of the state the next call updates
 
     def _ensure_state(self, o: torch.Tensor) -> None:
         if self.queue_pos is not None and self.queue_pos.shape[0] != o.shape[0]:

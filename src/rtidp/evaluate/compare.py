@@ -193,12 +193,10 @@ def load_rows(path: str | Path) -> list[Row]:
     return rows_from_json(data, str(path))
 
 
-def observation_sample(checkpoint: str, n: int = 256, seed: int = 0) -> torch.Tensor:
+def observation_sample(policy: Any, n: int = 256, seed: int = 0) -> torch.Tensor:
     """Real (n, To, obs_dim) observation histories from the policy's dataset, for latency timing."""
     from rtidp.data.dataset import build_dataset
-    from rtidp.interop import load_policy_any
 
-    policy = load_policy_any(checkpoint)
     data = build_dataset(policy.cfg)
     idx = torch.randint(len(data.train_windows), (n,), generator=torch.Generator().manual_seed(seed))
     obs, _ = data.batch(data.train_windows, idx)
@@ -216,6 +214,7 @@ def compare(
     max_steps: int | None = None,
     progress: bool = True,
     backend: str = "eager",
+    trust_pickle: bool = False,
 ) -> list[dict[str, Any]]:
     """Evaluate every row on the same seeds, then time each at batch 1; returns one result dict per row."""
     from rtidp.evaluate.bench import bench
@@ -228,7 +227,7 @@ def compare(
         bar.set_postfix_str(row.name)
         cfg = EvalConfig(checkpoint=row.checkpoint or checkpoint, sampler=row.spec, n_episodes=n_episodes,
                          seed_start=seed_start, n_action_steps=row.n_action_steps, workers=workers, batch=batch,
-                         max_steps=max_steps)
+                         max_steps=max_steps, trust_pickle=trust_pickle)
         summary = evaluate(cfg, progress=False)
         bar.update(n_episodes)
         results.append({"name": row.name, "checkpoint": cfg.checkpoint, "score": summary.to_json()})
@@ -238,7 +237,8 @@ def compare(
         bar.set_postfix_str(f"latency {row.name}")
         ckpt = res["checkpoint"]
         if ckpt not in loaded:
-            loaded[ckpt] = (load_policy_any(ckpt), observation_sample(ckpt))
+            policy = load_policy_any(ckpt, trust_pickle)
+            loaded[ckpt] = (policy, observation_sample(policy))
         policy, obs = loaded[ckpt]
         calls = latency_calls if row.spec.kind == "rti" or (row.spec.num_inference_steps or 100) < 50 else max(20, latency_calls // 5)
         res["latency"] = bench(policy, [row.spec], batches=(1,), backend=backend, n_calls=calls, warmup=5, obs=obs)[0]

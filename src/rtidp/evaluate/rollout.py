@@ -37,7 +37,7 @@ class EvalConfig:
     n_episodes: int = 50
     seed_start: int = 100000
     max_steps: int | None = None  # None: the task's own cap (Push-T 300, Lift/Can 400)
-    n_action_steps: int = 8  # actions executed per prediction (RTI: 1)
+    n_action_steps: int | None = 8  # actions executed per prediction (None: 1 for RTI, else the policy's own)
     workers: int = 2
     batch: int = 1
     start: str = "dp"
@@ -57,7 +57,7 @@ class EvalConfig:
         positive("n_episodes (--episodes)", self.n_episodes)
         positive("seed_start (--seed-start)", self.seed_start, 0)
         positive("max_steps (--max-steps)", self.max_steps, optional=True)
-        positive("n_action_steps (--n-action-steps)", self.n_action_steps)
+        positive("n_action_steps (--n-action-steps)", self.n_action_steps, optional=True)
         positive("workers (--workers)", self.workers)
         positive("batch (--batch)", self.batch)
         positive("warmup_calls", self.warmup_calls, 0)
@@ -186,6 +186,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> EvalSummary:
         raise ValueError(f"--start {cfg.start} applies to Push-T only; {policy.cfg.task} has one kind of start state")
     if cfg.max_steps is None:
         cfg = dataclasses.replace(cfg, max_steps=default_max_steps(policy.cfg.task))
+    if cfg.n_action_steps is None:
+        cfg = dataclasses.replace(cfg, n_action_steps=1 if cfg.sampler.kind == "rti" else policy.cfg.data.n_action_steps)
     if cfg.video_dir and policy.cfg.task != "pusht_state":
         raise ValueError(f"videos are only recorded for pusht_state; {policy.cfg.task} runs without a renderer")
     seeds = cfg.seeds()

@@ -11,13 +11,14 @@ has in memory, keeping its `predict_action(obs_dict)` / `reset()` interface.
 
 from __future__ import annotations
 
+import pickle
 from pathlib import Path
 from typing import Any, Sequence
 
 import torch
 
 from rtidp.config import DataConfig, ModelConfig, NoiseConfig, PolicyConfig
-from rtidp.interop.safe_pickle import load_checkpoint, to_plain
+from rtidp.interop.safe_pickle import UnsafePickleError, load_checkpoint, to_plain
 from rtidp.model.checkpoint import CheckpointError, check_normalizers, load_network
 from rtidp.model.policy import DiffusionPolicy
 
@@ -85,7 +86,8 @@ def policy_config(cfg: dict, path: Path) -> PolicyConfig:
         clip_sample=bool(sched.get("clip_sample", True)),
         clip_sample_range=float(sched.get("clip_sample_range", 1.0)),
         prediction_type=str(sched.get("prediction_type", "epsilon")),
-        num_inference_steps=p.get("num_inference_steps"),
+        # a DDIM policy's own step count would make a strided DDPM: keep all steps, the user picks --sampler ddim
+        num_inference_steps=p.get("num_inference_steps") if _short(sched.get("_target_")) == "DDPMScheduler" else None,
     )
     data = DataConfig(
         path=None,
@@ -124,12 +126,19 @@ def load_dp_checkpoint(path: str | Path, trust_pickle: bool = False, use_ema: bo
         raise CheckpointError(f"checkpoint not found: {path}")
     try:
         payload = load_checkpoint(path, trust=trust_pickle)
-    except (RuntimeError, EOFError, OSError) as e:
-        raise CheckpointError(f"{path}: not a readable torch checkpoint (truncated or corrupt?): {e}") from e
+    except UnsafePickleError:
+        raise
+    except (RuntimeError, EOFError, OSError, pickle.UnpicklingError, KeyError, TypeError, AttributeError, ValueError) as e:
+        raise CheckpointError(f"{path}: not a readable torch checkpoint (truncated or corrupt?): {type(e).__name__}: {e}") from e
     if not isinstance(payload, dict) or "cfg" not in payload or "state_dicts" not in payload:
         raise CheckpointError(f"{path}: expected a diffusion_policy payload with 'cfg' and 'state_dicts'")
     cfg = to_plain(payload["cfg"])
-    pcfg = policy_config(cfg, path)
+    try:
+        pcfg = policy_config(cfg, path)
+    except (KeyError, TypeError, ValueError) as e:
+        if isinstance(e, CheckpointError):
+            raise
+        raise CheckpointError(f"{path}: config field missing or invalid: {type(e).__name__}: {e}") from e
     if use_ema is None:
         use_ema = bool(cfg.get("training", {}).get("use_ema", False))
     which = "ema_model" if use_ema else "model"
@@ -174,7 +183,7 @@ class DPPolicyRTI:
         self.policy = dp_policy
         To = int(dp_policy.n_obs_steps)
         start = To - 1 if getattr(dp_policy, "oa_step_convention", False) else To
-        n = int(n_action_steps or dp_policy.n_action_steps)
+        n = int(dp_policy.n_action_steps if n_action_steps is None else n_action_steps)
         model = dp_policy.model
 
         def eps(x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
@@ -189,8 +198,17 @@ class DPPolicyRTI:
 
         self.controller = RTIController(
             eps, dp_policy.noise_scheduler, To, int(dp_policy.horizon), int(dp_policy.action_dim), steps, n,
-            obs_to_cond, chunk_to_action, action_start=start, generator=generator, **controller_kw,
+            obs_to_cond, chunk_to_action, action_start=start, generator=generator,
+            **{"first_steps": getattr(dp_policy, "num_inference_steps", None), **controller_kw},
         )
+
+    @property
+    def device(self) -> torch.device:
+        return self.policy.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.policy.dtype
 
     def reset(self, mask: Any = None) -> None:
         """All environments (diffusion_policy's runner calls reset() at each rollout) or those where mask is True."""

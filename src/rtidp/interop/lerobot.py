@@ -139,9 +139,6 @@ def load_lerobot_policy(folder: str | Path, task: str | None = None) -> Diffusio
     if cfg.get("type") != "diffusion":
         raise UnsupportedLeRobotPolicy(f"{folder}: config type is {cfg.get('type')!r}; rtidp loads LeRobot 'diffusion' policies")
     dims, action_dim = _features(cfg, folder)
-    if int(cfg.get("n_groups", 8)) != 8:
-        raise UnsupportedLeRobotPolicy(f"{folder}: n_groups {cfg['n_groups']}: LeRobot's final conv block keeps 8 groups "
-                                       "whatever n_groups says, which rtidp's network does not model")
     if cfg.get("noise_scheduler_type", "DDPM") not in ("DDPM", "DDIM"):
         raise UnsupportedLeRobotPolicy(f"{folder}: noise_scheduler_type {cfg.get('noise_scheduler_type')!r} is not supported")
     obs_dim = sum(dims.values())
@@ -159,7 +156,7 @@ def load_lerobot_policy(folder: str | Path, task: str | None = None) -> Diffusio
         data=DataConfig(path=None, horizon=int(cfg["horizon"]), n_obs_steps=To,
                         n_action_steps=int(cfg["n_action_steps"]), action_start=To - 1, obs_index=obs_index),
         model=ModelConfig(obs_dim=obs_dim, action_dim=action_dim, down_dims=tuple(int(d) for d in cfg["down_dims"]),
-                          kernel_size=int(cfg.get("kernel_size", 5)), n_groups=8,
+                          kernel_size=int(cfg.get("kernel_size", 5)), n_groups=int(cfg.get("n_groups", 8)),
                           diffusion_step_embed_dim=int(cfg.get("diffusion_step_embed_dim", 128)),
                           cond_predict_scale=bool(cfg.get("use_film_scale_modulation", True))),
         noise=NoiseConfig(num_train_timesteps=int(cfg.get("num_train_timesteps", 100)),
@@ -168,7 +165,7 @@ def load_lerobot_policy(folder: str | Path, task: str | None = None) -> Diffusio
                           clip_sample=bool(cfg.get("clip_sample", True)),
                           clip_sample_range=float(cfg.get("clip_sample_range", 1.0)),
                           prediction_type=str(cfg.get("prediction_type", "epsilon")),
-                          num_inference_steps=cfg.get("num_inference_steps")),
+                          num_inference_steps=cfg.get("num_inference_steps") if cfg.get("noise_scheduler_type", "DDPM") == "DDPM" else None),
     )
     policy = DiffusionPolicy(pcfg)
     load_network(policy, {unet_key(k): v for k, v in tensors.items() if k.startswith("diffusion.unet.")},

@@ -93,13 +93,24 @@ ALLOWED: dict[tuple[str, str], Any] = {
 """Every global a diffusion_policy low-dim checkpoint needs (torch storages are resolved by torch.load itself)."""
 
 
+def _fresh(obj: Any) -> Any:
+    """Plain functions are handed out as new wrappers each time, so a pickle's BUILD can only set attributes on a
+    throwaway object, never on torch's or codecs' own functions (classes here are stand-ins or builtins)."""
+    if isinstance(obj, (types.FunctionType, types.BuiltinFunctionType)):
+        def call(*args: Any, **kwargs: Any) -> Any:
+            return obj(*args, **kwargs)
+
+        return call
+    return obj
+
+
 def pickle_module(source: str, trust: bool = False) -> types.ModuleType:
     """A module torch.load accepts as `pickle_module`, whose Unpickler admits only ALLOWED (or anything if trust)."""
 
     class RestrictedUnpickler(pickle.Unpickler):
         def find_class(self, module: str, name: str) -> Any:
             if (module, name) in ALLOWED:
-                return ALLOWED[(module, name)]
+                return _fresh(ALLOWED[(module, name)])
             if trust:
                 return super().find_class(module, name)
             raise UnsafePickleError(

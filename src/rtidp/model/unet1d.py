@@ -14,6 +14,9 @@ from torch import nn
 from rtidp.config import ModelConfig
 
 
+FINAL_GROUPS = 8  # GroupNorm groups of the final conv block in Chi et al.'s code (its Conv1dBlock default)
+
+
 class SinusoidalPosEmb(nn.Module):
     """Transformer-style sinusoidal embedding of the diffusion step."""
 
@@ -144,8 +147,8 @@ class ConditionalUnet1D(nn.Module):
         self.up_modules = nn.ModuleList()
         for d_in, d_out in reversed(in_out[1:]):
             self.up_modules.append(nn.ModuleList([block(d_out * 2, d_in), block(d_in, d_in), Upsample1d(d_in)]))
-        self.final_conv = nn.Sequential(
-            Conv1dBlock(start_dim, start_dim, kernel_size, n_groups), nn.Conv1d(start_dim, input_dim, 1)
+        self.final_conv = nn.Sequential(  # 8 groups whatever n_groups says, as diffusion_policy and LeRobot build it
+            Conv1dBlock(start_dim, start_dim, kernel_size, FINAL_GROUPS), nn.Conv1d(start_dim, input_dim, 1)
         )
 
     @classmethod

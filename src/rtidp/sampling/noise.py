@@ -9,11 +9,10 @@ from __future__ import annotations
 from typing import Any, Union
 
 from diffusers import DDIMScheduler, DDPMScheduler
-from diffusers.schedulers.scheduling_utils import SchedulerMixin
 
 from rtidp.config import NoiseConfig
 
-Schedule = Union[NoiseConfig, SchedulerMixin]
+Schedule = Union[NoiseConfig, DDPMScheduler, DDIMScheduler]
 
 
 def _config(schedule: Schedule) -> dict[str, Any]:
@@ -28,8 +27,9 @@ def _config(schedule: Schedule) -> dict[str, Any]:
             "clip_sample_range": schedule.clip_sample_range,
             "prediction_type": schedule.prediction_type,
         }
-    if not isinstance(schedule, SchedulerMixin) or not hasattr(schedule, "config"):
-        raise TypeError(f"expected a NoiseConfig or a diffusers scheduler, got {type(schedule).__name__}")
+    if not isinstance(schedule, (DDPMScheduler, DDIMScheduler)):
+        raise TypeError(f"expected a NoiseConfig or a diffusers DDPMScheduler / DDIMScheduler, got {type(schedule).__name__} "
+                        "(other schedulers' steps are not what RTI's warm start assumes)")
     return dict(schedule.config)
 
 

@@ -187,6 +187,8 @@ def tune_k(
     Cost in network calls at batch n_pairs: 3 x K (three full denoises) + sum(K' + 1) over candidates,
     plus 2 x (max K' + 1) power iterations of `n_iter` jvp+vjp at batch n_lipschitz for L_k and m_k.
     """
+    if policy.inpaint:
+        raise NotImplementedError("tune-k does not support obs-inpainting policies (their sample holds observations too)")
     if criterion not in CRITERIA:
         raise ValueError(f"unknown criterion {criterion!r}; expected one of {CRITERIA}")
     if split not in ("val", "train"):

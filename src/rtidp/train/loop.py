@@ -42,6 +42,17 @@ def existing_run_files(out: str | Path) -> list[str]:
     return [f for f in RUN_FILES if (Path(out) / f).exists()]
 
 
+def clear_run(out: str | Path) -> None:
+    """Remove a run's files (latest, policy, log, loss plot, config, snapshots) from `out`, as --overwrite asks."""
+    out = Path(out)
+    for f in (*RUN_FILES, "loss.png", "config.json"):
+        (out / f).unlink(missing_ok=True)
+    snaps = out / "snapshots"
+    if snaps.is_dir():
+        for f in snaps.glob("*.safetensors"):
+            f.unlink()
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
