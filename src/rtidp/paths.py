@@ -1,9 +1,12 @@
-"""Checks that an output path can be written, made before any long work so no result is lost at the end."""
+"""Files named by users: output paths checked writable before any long work (so no result is lost at the end),
+and JSON inputs read with errors that name the file."""
 
 from __future__ import annotations
 
+import json
 import tempfile
 from pathlib import Path
+from typing import Any
 
 
 class OutputPathError(ValueError):
@@ -41,3 +44,14 @@ def check_writable_dir(path: str | Path, what: str = "output folder") -> None:
     if p.exists() and not p.is_dir():
         raise OutputPathError(f"{what} {p} exists and is not a directory")
     _probe_dir(_nearest_existing(p), what, p)
+
+
+def read_json(path: str | Path, error: type[Exception], what: str) -> Any:
+    """The parsed JSON of `path`, or `error` naming the file (`what` says which kind of file it should be)."""
+    p = Path(path)
+    if not p.is_file():
+        raise error(f"{what} not found: {p}")
+    try:
+        return json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise error(f"{p}: not valid JSON: {e}") from None

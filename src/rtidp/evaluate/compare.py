@@ -183,14 +183,9 @@ def check_rows(rows: list[Row], checkpoint: str, trust_pickle: bool = False, loa
 
 def load_rows(path: str | Path) -> list[Row]:
     """The rows of a rows file (see row_to_json for one row's format)."""
-    path = Path(path)
-    if not path.is_file():
-        raise RowsFileError(f"rows file not found: {path}")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise RowsFileError(f"{path}: not valid JSON: {e}") from None
-    return rows_from_json(data, str(path))
+    from rtidp.paths import read_json
+
+    return rows_from_json(read_json(path, RowsFileError, "rows file"), str(path))
 
 
 def observation_sample(policy: Any, n: int = 256, seed: int = 0) -> torch.Tensor:

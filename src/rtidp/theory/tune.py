@@ -289,13 +289,10 @@ def save_steps(result: TuneResult, path: str | Path) -> None:
 
 def load_steps(path: str | Path) -> list[int]:
     """The "rti_steps" list of a file written by `save_steps`, validated as a descending list ending at 0."""
+    from rtidp.paths import read_json
+
     path = Path(path)
-    if not path.is_file():
-        raise StepsFileError(f"RTI steps file not found: {path}")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise StepsFileError(f"{path}: not valid JSON: {e}") from e
+    data = read_json(path, StepsFileError, "RTI steps file")
     steps = data.get("rti_steps") if isinstance(data, dict) else None
     if not isinstance(steps, list) or not all(isinstance(k, int) and not isinstance(k, bool) for k in steps):
         raise StepsFileError(f"{path}: expected a JSON object with an integer list 'rti_steps', got {steps!r}")
