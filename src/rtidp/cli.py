@@ -76,9 +76,14 @@ def checkpoint_arg(args: argparse.Namespace) -> Path:
     return Path(args.checkpoint) if args.checkpoint else bundled_checkpoint()
 
 
-def add_checkpoint_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", help="rtidp .safetensors, diffusion_policy .ckpt or LeRobot policy folder "
-                                        "(default: the bundled Push-T policy)")
+def add_checkpoint_args(p: argparse.ArgumentParser, required: bool = False) -> None:
+    """--checkpoint (any format rtidp loads) and --trust-pickle, alike for every command."""
+    p.add_argument("--checkpoint", required=required, help="rtidp .safetensors, diffusion_policy .ckpt or LeRobot policy "
+                   "folder" + ("" if required else " (default: the bundled Push-T policy)"))
+    add_trust_pickle_arg(p)
+
+
+def add_trust_pickle_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trust-pickle", action="store_true",
                    help="diffusion_policy .ckpt: also unpickle globals outside rtidp's allowlist (may run the file's code)")
 
@@ -445,7 +450,7 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("import", help="convert a diffusion_policy .ckpt or a LeRobot policy folder into an rtidp checkpoint")
     i.add_argument("source", help="diffusion_policy .ckpt file or LeRobot DiffusionPolicy folder")
     i.add_argument("--out", required=True, help="output .safetensors file")
-    i.add_argument("--trust-pickle", action="store_true", help="unpickle globals outside rtidp's allowlist (may run code)")
+    add_trust_pickle_arg(i)
     i.add_argument("--overwrite", action="store_true")
     i.set_defaults(func=cmd_import)
 
@@ -494,8 +499,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ss = sub.add_parser("search-steps", help="smallest RTI step list whose success is within --tolerance of DP's "
                                               "(bisection over candidates sorted by NFE; evaluations cached)")
-    ss.add_argument("--checkpoint", required=True, help="rtidp .safetensors, diffusion_policy .ckpt or LeRobot folder")
-    ss.add_argument("--trust-pickle", action="store_true", help="diffusion_policy .ckpt: unpickle globals outside the allowlist")
+    add_checkpoint_args(ss, required=True)
     ss.add_argument("--candidates", type=parse_candidate_lists, metavar="LISTS",
                     help="semicolon-separated step lists, e.g. '0;1,0;2,1,0' (default: [K'..0] for K' in 0,1,2,4,6,9,12,15,18)")
     ss.add_argument("--tolerance", type=float, default=0.05, help="a list meets the target at success >= DP's - tolerance")
