@@ -194,6 +194,8 @@ def test_bad_inputs_are_named(policy):
         RTIController.from_policy(policy, SamplerSpec("rti"), n_action_steps=16)
     with pytest.raises(ValueError, match="positive integer"):
         RTIController.from_policy(policy, SamplerSpec("rti"), n_action_steps=0)
+    with pytest.raises(ValueError, match="obs is on meta but the policy is on cpu"):
+        RTIController.from_policy(policy, SamplerSpec("rti")).select_action(torch.zeros(2, 20, device="meta"))
     broken = tiny_policy().eval()
     broken.action_normalizer.scale.zero_()
     with pytest.raises(FloatingPointError, match="zero scale"):

@@ -101,6 +101,7 @@ class RTIController:
                 f"horizon {self.horizon} (at most {self.horizon - self.action_start})"
             )
         self.obs_dim = obs_dim
+        self.device: torch.device | None = None  # the network's device when known (from_policy): obs must be there
         self.obs_to_cond = obs_to_cond or self._flatten_newest
         self.chunk_to_action = chunk_to_action or _identity
         self.generator = generator
@@ -136,6 +137,7 @@ class RTIController:
             policy.n_obs_steps, policy.horizon, policy.sample_dim, n_action_steps, policy.global_cond,
             policy.from_model_space, policy.action_start, policy.cfg.model.obs_dim, generator,
         )
+        ctl.device = next(policy.model.parameters()).device
         return ctl
 
     # ----- state -----
@@ -178,6 +180,8 @@ class RTIController:
         if o.ndim != 2 or (self.obs_dim is not None and o.shape[1] != self.obs_dim):
             want = f"(B, {self.obs_dim})" if self.obs_dim is not None else "(B, obs_dim)"
             raise ValueError(f"obs must be the newest observation of each environment, shape {want}, got {tuple(o.shape)}")
+        if self.device is not None and o.device != self.device:
+            raise ValueError(f"obs is on {o.device} but the policy is on {self.device}; move the observations (obs.to(...))")
         if not o.is_floating_point():
             o = o.to(torch.float32)
         if not torch.isfinite(o).all():

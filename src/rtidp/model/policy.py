@@ -125,6 +125,9 @@ class DiffusionPolicy(nn.Module):
             raise ValueError(
                 f"obs must have shape (B, {self.n_obs_steps}, {self.cfg.model.obs_dim}), got {tuple(obs.shape)}"
             )
+        device = self.obs_normalizer.scale.device
+        if obs.device != device:
+            raise ValueError(f"obs is on {obs.device} but the policy is on {device}; move the observations (obs.to(...))")
         if not torch.isfinite(obs).all():
             raise ValueError("obs contains NaN or inf")
         cond = self.global_cond(obs)
