@@ -103,3 +103,19 @@ def test_bench_rows(tiny):
     assert rows[0]["speedup_vs_first_spec"] == 1.0
     table = format_bench(rows)
     assert table.count("\n") == len(rows) + 1 and "rti[2,1,0]-raw" in table
+
+
+def test_resized_policy_keeps_everything_but_the_widths(tiny, tmp_path):
+    from rtidp.cli import main
+    from rtidp.evaluate.bench import resized_policy
+
+    big = resized_policy(tiny, (32, 64))
+    assert big.cfg.model.down_dims == (32, 64) and big.cfg.data == tiny.cfg.data and big.cfg.noise == tiny.cfg.noise
+    assert torch.equal(big.obs_normalizer.scale, tiny.obs_normalizer.scale)
+    assert sum(p.numel() for p in big.model.parameters()) > sum(p.numel() for p in tiny.model.parameters())
+    out = tmp_path / "b.json"
+    assert main(["bench", "--down-dims", "16,32", "--batch", "1", "--calls", "1", "--warmup", "0", "--json", str(out)]) == 0
+    import json
+
+    rows = json.loads(out.read_text())
+    assert rows[0]["down_dims"] == [16, 32] and rows[0]["random_weights"] is True and rows[0]["parameters"] > 0

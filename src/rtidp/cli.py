@@ -380,16 +380,14 @@ def cmd_search_steps(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-
     import torch
 
-    from rtidp.evaluate.bench import bench, format_bench
+    from rtidp.evaluate.bench import bench, format_bench, resized_policy
     from rtidp.evaluate.compare import observation_sample
     from rtidp.interop import load_policy_any
-    from rtidp.sampling.factory import SamplerSpec
-
     from rtidp.model.runtime import BACKENDS
     from rtidp.paths import check_writable_file
+    from rtidp.sampling.factory import SamplerSpec
 
     unknown = [b for b in args.backend if b not in BACKENDS]
     if unknown:
@@ -407,10 +405,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
     specs = [SamplerSpec("ddpm"), SamplerSpec("ddim", 3), SamplerSpec("rti", rti_steps=(2, 1, 0)),
              SamplerSpec("rti", rti_steps=(3, 1, 0))]
     obs = observation_sample(policy)
+    if args.down_dims:
+        policy = resized_policy(policy, args.down_dims)
+    n_params = sum(p.numel() for p in policy.model.parameters())
     rows = []
     for backend in args.backend:
         rows += bench(policy, specs, batches=args.batch, backend=backend, n_calls=args.calls, warmup=args.warmup, obs=obs)
-    print(f"{ckpt.name}, {args.threads} threads, {args.calls} timed calls after {args.warmup} warm-up; "
+    for r in rows:
+        r.update(down_dims=list(policy.cfg.model.down_dims), parameters=n_params, random_weights=bool(args.down_dims))
+    size = f"random weights, down_dims {list(policy.cfg.model.down_dims)}" if args.down_dims else "trained weights"
+    print(f"{ckpt.name} ({size}, {n_params / 1e6:.1f} M parameters), {args.threads} threads, {args.calls} timed calls "
+          f"after {args.warmup} warm-up; "
           "speed-up relative to the first sampler (DDPM-100) at the same batch and backend")
     print(format_bench(rows))
     write_json(args.json, rows)
@@ -525,6 +530,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--calls", type=int, default=200, help="timed calls per measurement")
     b.add_argument("--warmup", type=int, default=20)
     b.add_argument("--threads", type=int, default=2)
+    b.add_argument("--down-dims", type=parse_int_list, metavar="D1,D2,...",
+                   help="time a randomly initialised network of this size instead (e.g. 256,512,1024: diffusion_policy's "
+                        "default, the size most users' checkpoints have), with the checkpoint's other settings")
     b.add_argument("--json", help="write the rows here")
     b.set_defaults(func=cmd_bench)
     return p

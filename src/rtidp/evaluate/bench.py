@@ -7,6 +7,7 @@ exactly len(rti_steps) network evaluations.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any, Callable, Sequence
 
@@ -21,6 +22,17 @@ from rtidp.sampling.factory import SamplerSpec
 
 COLUMNS = ("sampler", "batch", "backend", "nfe", "pred_ms_median", "pred_ms_p90", "forward_ms_median",
            "forward_ms_p90", "overhead", "speedup_vs_first_spec")
+
+
+def resized_policy(policy: DiffusionPolicy, down_dims: Sequence[int], seed: int = 0) -> DiffusionPolicy:
+    """A randomly initialised policy with other U-Net widths and everything else of `policy` (task, data layout,
+    noise schedule, normalisers): latency depends on the shapes, not on the values of the weights."""
+    cfg = dataclasses.replace(policy.cfg, model=dataclasses.replace(policy.cfg.model, down_dims=tuple(down_dims)))
+    torch.manual_seed(seed)
+    out = DiffusionPolicy(cfg)
+    out.obs_normalizer.load_state_dict(policy.obs_normalizer.state_dict())
+    out.action_normalizer.load_state_dict(policy.action_normalizer.state_dict())
+    return out.eval()
 
 
 def _timed(call: Callable[[], Any], n_calls: int, warmup: int, after: Callable[[], None] = lambda: None) -> list[float]:
