@@ -23,12 +23,14 @@ LIFT = ROOT / "checkpoints" / "lift.safetensors"
 DP = ROOT / "tests" / "fixtures" / "diffusion_policy" / "pusht_lowdim_global.ckpt"
 
 
-def config(scratch: Path, name: str, section: str, **fields: object) -> str:
+def train_with(scratch: Path, section: str, **fields: object) -> list[str]:
+    """`rtidp train` on the Push-T config with `fields` of `section` changed, into a fresh output folder."""
     d = json.loads((ROOT / "configs" / "pusht_state.json").read_text())
     d.setdefault(section, {}).update(fields)
-    p = scratch / f"{name}.json"
+    n = len(list(scratch.glob("cfg_*.json")))
+    p = scratch / f"cfg_{n}.json"
     p.write_text(json.dumps(d))
-    return str(p)
+    return ["train", "--config", str(p), "--out", str(scratch / f"run_{n}")]
 
 
 def probes(s: Path) -> list[tuple[str, list[str]]]:
@@ -71,20 +73,20 @@ def probes(s: Path) -> list[tuple[str, list[str]]]:
         ("video for Lift", ["eval", "--checkpoint", str(LIFT), "--video", str(s / "vid")]),
         ("train: out onto a finished run", ["train", "--config", str(ROOT / "configs" / "pusht_state.json"), "--out", str(finished)]),
         ("train: config missing", ["train", "--config", str(s / "none.json")]),
-        ("train: max_steps 0", ["train", "--config", config(s, "a", "train", max_steps=0), "--out", str(s / "r1")]),
-        ("train: max_steps -1", ["train", "--config", config(s, "b", "train", max_steps=-1), "--out", str(s / "r2")]),
-        ("train: batch_size 0", ["train", "--config", config(s, "c", "train", batch_size=0), "--out", str(s / "r3")]),
-        ("train: checkpoint_every 0", ["train", "--config", config(s, "d", "train", checkpoint_every=0), "--out", str(s / "r4")]),
-        ("train: val_every -5", ["train", "--config", config(s, "e", "train", val_every=-5), "--out", str(s / "r5")]),
-        ("train: lr NaN", ["train", "--config", config(s, "f", "train", lr=float("nan")), "--out", str(s / "r6")]),
-        ("train: n_obs_steps 0", ["train", "--config", config(s, "g", "data", n_obs_steps=0), "--out", str(s / "r7")]),
-        ("train: val_ratio 1.0", ["train", "--config", config(s, "h", "data", val_ratio=1.0), "--out", str(s / "r8")]),
-        ("train: val_ratio -0.1", ["train", "--config", config(s, "i", "data", val_ratio=-0.1), "--out", str(s / "r9")]),
-        ("train: horizon 10 for 3 down_dims", ["train", "--config", config(s, "j", "data", horizon=10), "--out", str(s / "r10")]),
-        ("train: n_groups 7", ["train", "--config", config(s, "k", "model", n_groups=7), "--out", str(s / "r11")]),
-        ("train: prediction_type v", ["train", "--config", config(s, "l", "noise", prediction_type="v"), "--out", str(s / "r12")]),
-        ("train: beta_schedule bogus", ["train", "--config", config(s, "m", "noise", beta_schedule="bogus"), "--out", str(s / "r13")]),
-        ("train: unknown field", ["train", "--config", config(s, "n", "train", learning_rate=1e-4), "--out", str(s / "r14")]),
+        ("train: max_steps 0", train_with(s, "train", max_steps=0)),
+        ("train: max_steps -1", train_with(s, "train", max_steps=-1)),
+        ("train: batch_size 0", train_with(s, "train", batch_size=0)),
+        ("train: checkpoint_every 0", train_with(s, "train", checkpoint_every=0)),
+        ("train: val_every -5", train_with(s, "train", val_every=-5)),
+        ("train: lr NaN", train_with(s, "train", lr=float("nan"))),
+        ("train: n_obs_steps 0", train_with(s, "data", n_obs_steps=0)),
+        ("train: val_ratio 1.0", train_with(s, "data", val_ratio=1.0)),
+        ("train: val_ratio -0.1", train_with(s, "data", val_ratio=-0.1)),
+        ("train: horizon 10 for 3 down_dims", train_with(s, "data", horizon=10)),
+        ("train: n_groups 7", train_with(s, "model", n_groups=7)),
+        ("train: prediction_type v", train_with(s, "noise", prediction_type="v")),
+        ("train: beta_schedule bogus", train_with(s, "noise", beta_schedule="bogus")),
+        ("train: unknown field", train_with(s, "train", learning_rate=1e-4)),
         ("train: --max-steps 0", ["train", "--config", str(ROOT / "configs" / "pusht_state.json"), "--out", str(s / "r15"), "--max-steps", "0"]),
         ("train: --resume missing", ["train", "--config", str(ROOT / "configs" / "pusht_state.json"), "--out", str(s / "r16"), "--resume", str(s / "none")]),
         ("bench --backend foo", ["bench", "--backend", "foo"]),

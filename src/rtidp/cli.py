@@ -13,20 +13,17 @@ if TYPE_CHECKING:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from rtidp.config import PolicyConfig
-    from rtidp.train.loop import Trainer
-
     from rtidp.paths import check_writable_dir
-    from rtidp.train.loop import existing_run_files
+    from rtidp.train.loop import Trainer, existing_run_files
 
     cfg = PolicyConfig.load(args.config)
     if args.dataset:
         cfg.data.path = args.dataset
     if args.threads is not None:
-        if args.threads < 1:
-            raise ValueError(f"--threads must be >= 1, got {args.threads}")
+        check_positive(threads=args.threads)
         cfg.train.num_threads = args.threads
-    if args.max_steps is not None and args.max_steps < 1:
-        raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
+    if args.max_steps is not None:
+        check_positive(max_steps=args.max_steps)
     out = Path(args.out or Path("runs") / Path(args.config).stem)
     check_writable_dir(out, "--out")
     found = existing_run_files(out)
@@ -91,7 +88,6 @@ def add_trust_pickle_arg(p: argparse.ArgumentParser) -> None:
 def cmd_import(args: argparse.Namespace) -> int:
     from rtidp.interop import load_policy_any, policy_format
     from rtidp.model.checkpoint import save_policy
-
     from rtidp.paths import check_writable_file
 
     src, out = Path(args.source), Path(args.out)

@@ -130,7 +130,7 @@ class RTIController:
 
         spec = spec or SamplerSpec("rti")
         if n_action_steps is None:
-            n_action_steps = 1 if spec.kind == "rti" else policy.cfg.data.n_action_steps
+            n_action_steps = spec.default_n_action_steps(policy.cfg.data.n_action_steps)
         ctl = cls.__new__(cls)
         ctl._setup(
             eps or policy.eps, make_first(spec, policy.cfg.noise), make_warm(spec, policy.cfg.noise, policy.cfg.discrete.dims),
@@ -266,23 +266,20 @@ class RTIController:
             raise FloatingPointError(
                 "the predicted actions contain NaN or inf: check the action normaliser (a zero scale?) and the network weights"
             )
+        # a partial prediction only happens after everyone predicted once, so prev and queue exist then
         if self.warm is not None:
-            if self.prev is None:
-                self.prev = torch.zeros((need.shape[0], *out.shape[1:]), dtype=out.dtype, device=out.device)
             if everyone:
                 self.prev = out
                 self.has_prev = torch.ones_like(need)
             else:
-                self.prev[idx] = out
+                self.prev[idx] = out  # type: ignore[index]
                 self.has_prev[idx] = True  # type: ignore[index]
         acts = chunk[:, self.action_start : self.action_start + self.n_action_steps]
-        if self.queue is None or self.queue.shape[0] != need.shape[0]:
-            self.queue = torch.zeros((need.shape[0], *acts.shape[1:]), dtype=acts.dtype, device=acts.device)
         if everyone:
             self.queue = acts
             self.queue_pos = torch.zeros_like(self.queue_pos)  # type: ignore[arg-type]
         else:
-            self.queue = self.queue.clone()
+            self.queue = self.queue.clone()  # type: ignore[union-attr]
             self.queue[idx] = acts
             self.queue_pos = self.queue_pos.clone()  # type: ignore[union-attr]
             self.queue_pos[idx] = 0

@@ -27,7 +27,7 @@ class ObsWindow:
             self.fill = self.fill | mask.to(self.fill.device)  # type: ignore[operator]
 
     def push(self, obs: torch.Tensor) -> torch.Tensor:
-        """Append the newest (B, O) observation; returns the (B, To, O) window (a view: copy it to keep it)."""
+        """Append the newest (B, O) observation; returns the (B, To, O) window (a new tensor each call)."""
         if self.buf is None or self.fill is None:
             self.buf = obs[:, None].repeat(1, self.n_obs_steps, 1)
             self.fill = torch.zeros(obs.shape[0], dtype=torch.bool, device=obs.device)

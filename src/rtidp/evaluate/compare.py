@@ -47,25 +47,24 @@ def default_rows(auto_steps: list[int] | None, cfg: "PolicyConfig | None" = None
     dims (RTI-clip, factor 10) when the policy has discrete dims and no scale_factor.
     auto_steps: `rtidp tune-k`'s list, added as one more RTI row.
     """
+    dp = Row("DP (DDPM-100, 8 actions)", SamplerSpec("ddpm"), 8)
+    clip = None
     if cfg is not None and cfg.task != PUSHT:
         clip = default_clip_factor(cfg)
         rti = "RTI-clip" if clip else "RTI"
-        rows = [Row("DP (DDPM-100, 8 actions)", SamplerSpec("ddpm"), 8),
-                Row(f"{rti} [2,1,0]", SamplerSpec("rti", rti_steps=(2, 1, 0), clip_factor=clip), 1)]
-        if auto_steps is not None:
-            rows.append(Row(f"{rti} auto K'={auto_steps[0]}",
-                            SamplerSpec("rti", rti_steps=tuple(auto_steps), clip_factor=clip), 1))
-        return rows
-    rows = [
-        Row("DP (DDPM-100, 8 actions)", SamplerSpec("ddpm"), 8),
-        Row("DDPM-100, 1 action", SamplerSpec("ddpm"), 1),
-        Row("DDIM-3 cold, 1 action", SamplerSpec("ddim", 3), 1),
-        Row("DDIM-10 cold, 1 action", SamplerSpec("ddim", 10), 1),
-        Row("RTI [2,1,0]", SamplerSpec("rti", rti_steps=(2, 1, 0)), 1),
-        Row("RTI [3,1,0]", SamplerSpec("rti", rti_steps=(3, 1, 0)), 1),
-    ]
+        rows = [dp, Row(f"{rti} [2,1,0]", SamplerSpec("rti", rti_steps=(2, 1, 0), clip_factor=clip), 1)]
+    else:
+        rti = "RTI"
+        rows = [
+            dp,
+            Row("DDPM-100, 1 action", SamplerSpec("ddpm"), 1),
+            Row("DDIM-3 cold, 1 action", SamplerSpec("ddim", 3), 1),
+            Row("DDIM-10 cold, 1 action", SamplerSpec("ddim", 10), 1),
+            Row("RTI [2,1,0]", SamplerSpec("rti", rti_steps=(2, 1, 0)), 1),
+            Row("RTI [3,1,0]", SamplerSpec("rti", rti_steps=(3, 1, 0)), 1),
+        ]
     if auto_steps is not None:
-        rows.append(Row(f"RTI auto K'={auto_steps[0]}", SamplerSpec("rti", rti_steps=tuple(auto_steps)), 1))
+        rows.append(Row(f"{rti} auto K'={auto_steps[0]}", SamplerSpec("rti", rti_steps=tuple(auto_steps), clip_factor=clip), 1))
     return rows
 
 

@@ -187,7 +187,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> EvalSummary:
     if cfg.max_steps is None:
         cfg = dataclasses.replace(cfg, max_steps=default_max_steps(policy.cfg.task))
     if cfg.n_action_steps is None:
-        cfg = dataclasses.replace(cfg, n_action_steps=1 if cfg.sampler.kind == "rti" else policy.cfg.data.n_action_steps)
+        cfg = dataclasses.replace(cfg, n_action_steps=cfg.sampler.default_n_action_steps(policy.cfg.data.n_action_steps))
     if cfg.video_dir and policy.cfg.task != "pusht_state":
         raise ValueError(f"videos are only recorded for pusht_state; {policy.cfg.task} runs without a renderer")
     seeds = cfg.seeds()

@@ -45,6 +45,10 @@ class SamplerSpec:
         if c is not None and (isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c) or c <= 0):
             raise ValueError(f"clip_factor must be a positive number, got {c!r}")
 
+    def default_n_action_steps(self, policy_n_action_steps: int) -> int:
+        """Actions executed per prediction when none is asked for: 1 for RTI (closed loop), the policy's own else."""
+        return 1 if self.kind == "rti" else policy_n_action_steps
+
     @property
     def label(self) -> str:
         if self.kind == "rti":

@@ -15,33 +15,18 @@ from rtidp.config import NoiseConfig
 Schedule = Union[NoiseConfig, DDPMScheduler, DDIMScheduler]
 
 
-def _config(schedule: Schedule) -> dict[str, Any]:
-    if isinstance(schedule, NoiseConfig):
-        return {
-            "num_train_timesteps": schedule.num_train_timesteps,
-            "beta_start": schedule.beta_start,
-            "beta_end": schedule.beta_end,
-            "beta_schedule": schedule.beta_schedule,
-            "variance_type": schedule.variance_type,
-            "clip_sample": schedule.clip_sample,
-            "clip_sample_range": schedule.clip_sample_range,
-            "prediction_type": schedule.prediction_type,
-        }
-    if not isinstance(schedule, (DDPMScheduler, DDIMScheduler)):
-        raise TypeError(f"expected a NoiseConfig or a diffusers DDPMScheduler / DDIMScheduler, got {type(schedule).__name__} "
-                        "(other schedulers' steps are not what RTI's warm start assumes)")
-    return dict(schedule.config)
-
-
 def num_train_timesteps(schedule: Schedule) -> int:
-    return int(_config(schedule)["num_train_timesteps"])
+    return noise_config(schedule).num_train_timesteps
 
 
 def noise_config(schedule: Schedule) -> NoiseConfig:
     """The NoiseConfig of a diffusers scheduler (for storing it in an rtidp checkpoint)."""
     if isinstance(schedule, NoiseConfig):
         return schedule
-    c = _config(schedule)
+    if not isinstance(schedule, (DDPMScheduler, DDIMScheduler)):
+        raise TypeError(f"expected a NoiseConfig or a diffusers DDPMScheduler / DDIMScheduler, got {type(schedule).__name__} "
+                        "(other schedulers' steps are not what RTI's warm start assumes)")
+    c = dict(schedule.config)
     if c.get("trained_betas") is not None:
         raise ValueError("schedulers with explicit trained_betas are not supported; use a named beta_schedule")
     if c.get("thresholding"):
