@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -12,6 +14,8 @@ from rtidp.cli import set_checkout_defaults
 from rtidp.config import DataConfig, ModelConfig, PolicyConfig, TrainConfig, default_pusht_zarr
 
 set_checkout_defaults()  # the shared Push-T zarr beside the checkout, as the `rtidp` command finds it
+# compiled graphs go to a cache of this test session (workers spawned by evaluations inherit it), not the user's
+os.environ.setdefault("RTIDP_CACHE", tempfile.mkdtemp(prefix="rtidp-test-cache-"))
 from rtidp.data.dataset import WindowDataset
 from rtidp.data.windows import window_indices
 

@@ -11,7 +11,7 @@ import torch
 from conftest import lift_config, tiny_config, tiny_policy
 from rtidp.evaluate.compare import (RowsFileError, Row, default_rows, load_rows, row_to_json, rows_from_json,
                                     save_rows)
-from rtidp.sampling.factory import SamplerSpec
+from rtidp.sampling.factory import RTI_DEFAULT, SamplerSpec
 
 SWEEP = Path(__file__).parents[1] / "configs" / "compare" / "pusht_rti_sweep.json"
 ROWS = [
@@ -87,13 +87,17 @@ def test_rows_file_missing_or_not_json(tmp_path):
 
 def test_default_rows_follow_the_task_and_discrete_strategy(tmp_path):
     pusht = default_rows(None)
-    assert default_rows(None, tiny_config()) == pusht and len(pusht) == 6
+    assert default_rows(None, tiny_config()) == pusht and len(pusht) == 9
+    assert pusht[-1].spec == RTI_DEFAULT and pusht[-1].n_action_steps == 8 and pusht[4].spec.guess == "raw"
     lift = default_rows(None, lift_config(tmp_path / "x.hdf5"))  # raw gripper: RTI-clip
-    assert lift == [Row("DP (DDPM-100, 8 actions)", SamplerSpec("ddpm"), 8),
-                    Row("RTI-clip [2,1,0]", SamplerSpec("rti", rti_steps=(2, 1, 0), clip_factor=10.0), 1)]
+    assert lift[:2] == [Row("DP (DDPM-100, 8 actions)", SamplerSpec("ddpm"), 8),
+                        Row("RTI-clip [2,1,0]", SamplerSpec("rti", rti_steps=(2, 1, 0), clip_factor=10.0), 1)]
+    assert lift[2].spec.clip_factor == 10.0 and lift[2].spec.rti_steps == RTI_DEFAULT.rti_steps
     scaled = default_rows([4, 3, 2, 1, 0], lift_config(tmp_path / "x.hdf5", scale=10.0))  # trained on gripper/10
-    assert [r.name for r in scaled] == ["DP (DDPM-100, 8 actions)", "RTI [2,1,0]", "RTI auto K'=4"]
-    assert all(r.spec.clip_factor is None for r in scaled) and scaled[2].spec.rti_steps == (4, 3, 2, 1, 0)
+    assert [r.name for r in scaled][-1] == "RTI auto K'=4 (raw)"
+    assert all(r.spec.clip_factor is None for r in scaled) and scaled[-1].spec.rti_steps == (4, 3, 2, 1, 0)
+    tuned = default_rows(SamplerSpec("rti", rti_steps=(3, 2, 1, 0), guess="renoise"))
+    assert tuned[-1].name == "RTI auto K'=3 (renoise)" and tuned[-1].spec.guess == "renoise"
 
 
 def fake_compare(calls: list):
@@ -126,7 +130,8 @@ def test_cli_compare_rows_and_task_defaults(tmp_path, monkeypatch, capsys, lift_
     calls: list = []
     monkeypatch.setattr(cmp, "compare", fake_compare(calls))
     assert main(["compare", "--checkpoint", str(lift_policy), "--episodes", "2", "--out", "defaults"]) == 0
-    assert [r.name for r in calls[-1]] == ["DP (DDPM-100, 8 actions)", "RTI-clip [2,1,0]"]
+    assert [r.name for r in calls[-1]] == ["DP (DDPM-100, 8 actions)", "RTI-clip [2,1,0]",
+                                           "RTI-clip [30,15,7,3,0] renoise, 8 actions (default)"]
     assert (tmp_path / "defaults" / "compare.md").read_text().startswith("Task lift_lowdim")
     rows = tmp_path / "rows.json"
     save_rows([ROWS[0], ROWS[1], ROWS[3]], rows)

@@ -117,5 +117,5 @@ def test_resized_policy_keeps_everything_but_the_widths(tiny, tmp_path):
     assert main(["bench", "--down-dims", "16,32", "--batch", "1", "--calls", "1", "--warmup", "0", "--json", str(out)]) == 0
     import json
 
-    rows = json.loads(out.read_text())
+    rows = json.loads(out.read_text())["rows"]
     assert rows[0]["down_dims"] == [16, 32] and rows[0]["random_weights"] is True and rows[0]["parameters"] > 0

@@ -24,7 +24,7 @@ from rtidp.theory import (
     estimate_lipschitz,
     format_table,
     jacobian_norms,
-    load_steps,
+    load_method, load_steps,
     save_steps,
     step_factors,
     tune_k,
@@ -186,3 +186,10 @@ def test_tune_k_runs_on_a_tiny_policy(tmp_path) -> None:
     assert load_steps(tmp_path / "k.json") == res.rti_steps
     again = tune_k(policy, ds, tolerance=1.0, candidates=[0, 1, 3], n_pairs=4, n_iter=2, n_lipschitz=2)
     assert again.table == res.table  # seeded: the same table twice
+    assert load_method(tmp_path / "k.json") == {"guess": "raw", "tail": "repeat"}
+    # the re-noised warm start: same guess and contraction figures, another empirical error wherever K' > 0
+    rn = tune_k(policy, ds, tolerance=1.0, candidates=[0, 1, 3], n_pairs=4, n_iter=2, n_lipschitz=2, guess="renoise")
+    assert rn.table[0] == res.table[0] and rn.table[2].start_gap == res.table[2].start_gap
+    assert rn.table[2].empirical_error != res.table[2].empirical_error
+    save_steps(rn, tmp_path / "rn.json")
+    assert load_method(tmp_path / "rn.json")["guess"] == "renoise"

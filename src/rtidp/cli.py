@@ -73,6 +73,12 @@ def checkpoint_arg(args: argparse.Namespace) -> Path:
     return Path(args.checkpoint) if args.checkpoint else bundled_checkpoint()
 
 
+def missing(ckpt: Path) -> int:
+    """The exit status of a command whose checkpoint is not there, after saying so."""
+    print(f"error: checkpoint not found: {ckpt}", file=sys.stderr)
+    return 2
+
+
 def add_checkpoint_args(p: argparse.ArgumentParser, required: bool = False) -> None:
     """--checkpoint (any format rtidp loads) and --trust-pickle, alike for every command."""
     p.add_argument("--checkpoint", required=required, help="rtidp .safetensors, diffusion_policy .ckpt or LeRobot policy "
@@ -133,45 +139,69 @@ def parse_int_list(text: str) -> tuple[int, ...]:
 
 
 RTI_ONLY = {"rti_steps": "--rti-steps", "rti_steps_file": "--rti-steps-file", "guess": "--guess",
-            "step_kind": "--step-kind", "first_kind": "--first-kind", "clip_factor": "--clip-factor"}
+            "step_kind": "--step-kind", "first_kind": "--first-kind", "clip_factor": "--clip-factor",
+            "tail": "--tail", "escalate": "--escalate", "escalate_steps": "--escalate-steps", "ensemble": "--ensemble",
+            "refresh": "--refresh", "execute": "--execute"}
 
 
 def sampler_spec(args: argparse.Namespace) -> "SamplerSpec":
-    """The sampler the arguments name; RTI-only options with another sampler are an error, not ignored."""
-    from rtidp.sampling.factory import SamplerSpec
+    """The sampler the arguments name; RTI-only options with another sampler are an error, not ignored.
+
+    `--sampler rti` alone runs RTI_DEFAULT. A step list (--rti-steps, or a --rti-steps-file and the method it stores)
+    names a warm start of its own: the paper's (raw guess, one action per prediction) unless other options say
+    otherwise, so `--rti-steps 2,1,0` is the paper's RTI. Options given on the command line always win."""
+    from rtidp.sampling.factory import RTI_DEFAULT, SamplerSpec
 
     given = [flag for name, flag in RTI_ONLY.items() if getattr(args, name) is not None]
     if args.sampler != "rti" and given:
         raise ValueError(f"{', '.join(given)} only apply to --sampler rti (got --sampler {args.sampler})")
-    steps = (2, 1, 0) if args.rti_steps is None else args.rti_steps
+    if args.sampler != "rti":
+        return SamplerSpec(kind=args.sampler, num_inference_steps=args.num_inference_steps)
+    method: dict = {}
+    base = RTI_DEFAULT
+    steps = RTI_DEFAULT.rti_steps
+    if args.rti_steps is not None:
+        base, steps = SamplerSpec("rti"), args.rti_steps
     if args.rti_steps_file:
         if args.rti_steps:
             raise ValueError("give --rti-steps or --rti-steps-file, not both")
-        from rtidp.theory.tune import load_steps
+        from rtidp.theory.tune import load_method, load_steps
 
-        steps = tuple(load_steps(args.rti_steps_file))
-    return SamplerSpec(
-        kind=args.sampler,
-        num_inference_steps=args.num_inference_steps,
-        rti_steps=steps,
-        guess=args.guess or "raw",
-        step_kind=args.step_kind or "ddpm",
-        first_kind=args.first_kind or "ddpm",
-        clip_factor=args.clip_factor,
-    )
+        base, steps = SamplerSpec("rti"), tuple(load_steps(args.rti_steps_file))
+        method = load_method(args.rti_steps_file)
+    args.file_n_action_steps = method.pop("n_action_steps", None)
+
+    def pick(name: str) -> object:
+        v = getattr(args, name, None)
+        return v if v is not None else method.get(name, getattr(base, name))
+
+    return SamplerSpec(kind="rti", rti_steps=steps, **{f: pick(f) for f in (
+        "num_inference_steps", "guess", "step_kind", "first_kind", "clip_factor", "tail", "escalate", "escalate_steps",
+        "ensemble", "refresh", "execute")})
 
 
 def add_sampler_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sampler", default="ddpm", choices=["ddpm", "ddim", "rti"])
     p.add_argument("--num-inference-steps", type=int,
                    help="denoising steps of ddpm/ddim, or of RTI's first prediction (default: the policy's own, else all train steps)")
-    p.add_argument("--rti-steps", type=parse_int_list, help="RTI warm-start timesteps (default 2,1,0)")
+    p.add_argument("--rti-steps", type=parse_int_list, help="RTI warm-start timesteps; giving them runs the paper's RTI over them (raw guess, one action) unless other "
+                        "options say otherwise (default: RTI_DEFAULT, renoise 30,15,7,3,0 executing the policy's chunk)")
     p.add_argument("--rti-steps-file", help="JSON written by `rtidp tune-k` or `rtidp search-steps` (instead of --rti-steps)")
-    p.add_argument("--guess", choices=["raw", "renoise"], help="RTI: use the shifted chunk as is (default), or re-noise it to K'")
+    p.add_argument("--guess", choices=["raw", "renoise"], help="RTI: re-noise the shifted chunk to K' (RTI_DEFAULT's) or use it as is (raw, the paper's; the default with --rti-steps)")
     p.add_argument("--step-kind", choices=["ddpm", "ddim"], help="RTI: scheduler of the warm steps (default ddpm)")
     p.add_argument("--first-kind", choices=["ddpm", "ddim"],
                    help="RTI: sampler of each episode's first prediction (steps: --num-inference-steps)")
     p.add_argument("--clip-factor", type=float, help="RTI 'clip': snap the guess's discrete dims to +-1/factor (e.g. 10)")
+    p.add_argument("--tail", choices=["repeat", "extrapolate"],
+                   help="RTI: fill the shifted chunk's end by repeating its last action (default) or extrapolating")
+    p.add_argument("--escalate", type=float,
+                   help="adaptive RTI: redo a prediction over --escalate-steps when its first warm step moves the plan by more than this (rms, normalised)")
+    p.add_argument("--escalate-steps", type=parse_int_list, help="adaptive RTI: the longer list, e.g. 10,5,0")
+    p.add_argument("--ensemble", type=float,
+                   help="RTI: temporal ensembling of the executed action, weights exp(-ENSEMBLE * age in steps)")
+    p.add_argument("--refresh", type=int, help="RTI: every REFRESH-th prediction is a full denoise (first kind/steps)")
+    p.add_argument("--execute", choices=["one", "chunk"],
+                   help="RTI: actions per prediction unless --n-action-steps says: one (closed loop) or the policy's chunk")
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -181,15 +211,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
     spec = sampler_spec(args)
     ckpt = checkpoint_arg(args)
     if not ckpt.exists():
-        print(f"error: checkpoint not found: {ckpt}", file=sys.stderr)
-        return 2
+        return missing(ckpt)
     cfg = EvalConfig(
         checkpoint=str(ckpt),
         sampler=spec,
         n_episodes=args.episodes,
         seed_start=args.seed_start,
         max_steps=args.max_steps,
-        n_action_steps=args.n_action_steps,  # None: 1 for RTI, else the policy's own (8 for DP's Push-T)
+        # None: the steps file's, else 1 for RTI, else the policy's own (8 for DP's Push-T)
+        n_action_steps=args.n_action_steps if args.n_action_steps is not None else getattr(args, "file_n_action_steps", None),
         workers=args.workers,
         batch=args.batch,
         start=args.start,
@@ -197,6 +227,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         video_episodes=args.video_episodes,
         trust_pickle=args.trust_pickle,
         threads_per_worker=args.threads,
+        backend=args.backend,
     )
     from rtidp.paths import check_writable_dir, check_writable_file
 
@@ -260,7 +291,7 @@ def cmd_tune_k(args: argparse.Namespace) -> int:
         policy.cfg.data.path = args.dataset
     result = tune_k(policy, build_dataset(policy.cfg), args.tolerance, candidates=range(0, args.max_k + 1),
                     n_pairs=args.pairs, seed=args.seed, criterion=args.criterion, split=args.split,
-                    clip_factor=args.clip_factor)
+                    clip_factor=args.clip_factor, guess=args.guess, tail=args.tail)
     print(format_table(result))
     save_steps(result, args.out)
     print(f"wrote {args.out}: rti_steps {result.rti_steps} (use: rtidp eval --sampler rti --rti-steps-file {args.out})")
@@ -276,8 +307,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
     ckpt = checkpoint_arg(args)
     if not ckpt.exists():
-        print(f"error: checkpoint not found: {ckpt}", file=sys.stderr)
-        return 2
+        return missing(ckpt)
     policy = load_policy_any(ckpt, args.trust_pickle)
     policy_cfg = policy.cfg
     if args.rows:
@@ -286,7 +316,12 @@ def cmd_compare(args: argparse.Namespace) -> int:
         auto = None
         steps_file = Path(args.rti_steps_file)
         if steps_file.is_file():
-            auto = load_steps(steps_file)
+            from rtidp.sampling.factory import SamplerSpec
+            from rtidp.theory.tune import load_method
+
+            method = load_method(steps_file)
+            method.pop("n_action_steps", None)
+            auto = SamplerSpec("rti", rti_steps=tuple(load_steps(steps_file)), **method)
         else:
             print(f"note: {steps_file} not found; run `rtidp tune-k` to add the automatic-K' row", file=sys.stderr)
         rows = default_rows(auto, policy_cfg)
@@ -313,7 +348,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     header = (
         f"Task {task}, policy `{ckpt.name}`, {args.episodes} episodes (seeds {args.seed_start}.."
         f"{args.seed_start + args.episodes - 1}{starts}), max {default_max_steps(task)} steps. Latency: batch 1, "
-        f"{platform.machine()} CPU, 2 threads, network backend {args.backend}, after warm-up. Command: `rtidp compare --episodes {args.episodes}"
+        f"{platform.machine()} CPU, 2 threads, backend {args.backend} (rollouts too), after warm-up. Command: `rtidp compare --episodes {args.episodes}"
         + (f" --rows {args.rows}" if args.rows else "") + "".join(f" --skip '{r}'" for r in args.skip) + "`\n"
     )
     write_outputs(results, Path(args.out), header)
@@ -378,16 +413,18 @@ def cmd_search_steps(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     import torch
 
-    from rtidp.evaluate.bench import bench, format_bench, resized_policy
+    from rtidp.deploy.compiled import CONTROLLER_BACKENDS
+    from rtidp.evaluate.bench import PAPER_LOOP, bench, format_bench, interleaved, resized_policy, startup
     from rtidp.evaluate.compare import observation_sample
     from rtidp.interop import load_policy_any
-    from rtidp.model.runtime import BACKENDS
     from rtidp.paths import check_writable_file
-    from rtidp.sampling.factory import SamplerSpec
+    from rtidp.sampling.factory import RTI_DEFAULT, SamplerSpec
 
-    unknown = [b for b in args.backend if b not in BACKENDS]
+    known = (*CONTROLLER_BACKENDS, PAPER_LOOP)
+    unknown = [b for b in args.backend if b not in known]
     if unknown:
-        raise ValueError(f"--backend {','.join(unknown)} unknown; expected a comma-separated subset of {','.join(BACKENDS)}")
+        raise ValueError(f"--backend {','.join(unknown)} unknown; expected a comma-separated subset of {','.join(known)}")
+    check_positive(rounds=args.rounds)
     if not args.batch or min(args.batch) < 1:
         raise ValueError(f"--batch sizes must be >= 1, got {','.join(map(str, args.batch)) or 'none'}")
     check_positive(calls=args.calls, threads=args.threads)
@@ -398,8 +435,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     ckpt = checkpoint_arg(args)
     torch.set_num_threads(args.threads)
     policy = load_policy_any(ckpt, args.trust_pickle)
-    specs = [SamplerSpec("ddpm"), SamplerSpec("ddim", 3), SamplerSpec("rti", rti_steps=(2, 1, 0)),
-             SamplerSpec("rti", rti_steps=(3, 1, 0))]
+    paper_rti = SamplerSpec("rti", rti_steps=(2, 1, 0))  # the paper's method: raw guess
+    specs = [SamplerSpec("ddpm"), SamplerSpec("ddim", 3), paper_rti, RTI_DEFAULT]
     obs = observation_sample(policy)
     if args.down_dims:
         policy = resized_policy(policy, args.down_dims)
@@ -414,7 +451,49 @@ def cmd_bench(args: argparse.Namespace) -> int:
           f"after {args.warmup} warm-up; "
           "speed-up relative to the first sampler (DDPM-100) at the same batch and backend")
     print(format_bench(rows))
-    write_json(args.json, rows)
+    contenders = [(PAPER_LOOP, paper_rti), ("eager", paper_rti), ("jit", paper_rti), ("graph", paper_rti), ("graph", RTI_DEFAULT)]
+    side = interleaved(policy, contenders, obs, rounds=args.rounds, calls=max(1, args.calls // args.rounds) * 2,
+                       warmup=args.warmup)
+    fwd = {r["backend"]: r["forward_ms_median"] for r in rows if r["batch"] == 1}
+    for r in side:
+        f = fwd.get({"graph": "graph", PAPER_LOOP: PAPER_LOOP}.get(r["backend"], r["backend"]))
+        r["overhead"] = r["pred_ms_median"] / (r["nfe"] * f) if f else None
+    print(f"\nSide by side, batch 1, {args.rounds} alternating rounds (speed-up against the paper's loop; overhead: "
+          "prediction / (NFE x forward of the same backend, from the table above)):")
+    for r in side:
+        over = f", overhead {r['overhead']:.2f}" if r.get("overhead") else ""
+        print(f"  {r['sampler']:<22} {r['backend']:<10} median {r['pred_ms_median']:7.2f} ms  p90 {r['pred_ms_p90']:7.2f} ms  "
+              f"{r['speedup_vs_first']:.2f}x{over}")
+    start = startup(policy, RTI_DEFAULT) if "graph" in args.backend else {}
+    if start:
+        print(f"\nStart-up of the default controller (graph backend, batch 1): build {start['cold_build_s']:.2f} s, first call "
+              f"(full denoise) {start['cold_first_call_s']:.2f} s, first warm call {start['cold_first_warm_call_s']:.2f} s with an "
+              f"empty compile cache; {start['warm_build_s']:.2f} / {start['warm_first_call_s']:.2f} / "
+              f"{start['warm_first_warm_call_s']:.2f} s with it filled")
+    write_json(args.json, {"rows": rows, "side_by_side": side, "startup": start, "threads": args.threads,
+                           "down_dims": list(policy.cfg.model.down_dims), "parameters": n_params})
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    import torch
+
+    from rtidp.deploy.export import export_policy
+    from rtidp.interop import load_policy_any
+    from rtidp.paths import check_writable_dir
+
+    spec = sampler_spec(args)
+    ckpt = checkpoint_arg(args)
+    if not ckpt.exists():
+        return missing(ckpt)
+    check_writable_dir(args.out, "--out")
+    torch.set_num_threads(args.threads)
+    policy = load_policy_any(ckpt, args.trust_pickle)
+    print(f"exporting {ckpt} ({spec.label}) to {args.out}: the first prediction unrolls every DDPM step, "
+          "which takes a few minutes for a full-size network", flush=True)
+    meta = export_policy(policy, args.out, spec, source=ckpt)
+    print(f"wrote {args.out}/{{first.onnx,warm.onnx,policy.json,runner.py}} in {meta['export_s']} s; run it with "
+          f"onnxruntime alone: `from runner import OnnxRTIPolicy` (in {args.out})")
     return 0
 
 
@@ -446,6 +525,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--video", help="write GIFs of the first --video-episodes episodes into this folder")
     e.add_argument("--video-episodes", type=int, default=2)
     e.add_argument("--threads", type=int, help="torch threads per worker (default: cores / workers)")
+    e.add_argument("--backend", default="graph", choices=["graph", "jit", "jit-opt", "onnx", "eager"],
+                   help="how the network and warm steps run (default graph: traced network and one compiled graph per "
+                        "warm step, checked against eager when built; eager: plain PyTorch)")
     e.set_defaults(func=cmd_eval)
 
     i = sub.add_parser("import", help="convert a diffusion_policy .ckpt or a LeRobot policy folder into an rtidp checkpoint")
@@ -477,6 +559,9 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--threads", type=int, default=2)
     k.add_argument("--dataset", help="override the dataset path")
     k.add_argument("--clip-factor", type=float, help="snap the guess's discrete dims to +-1/factor, as RTI-clip does")
+    k.add_argument("--guess", choices=["raw", "renoise"], default="renoise",
+                   help="the warm start to choose K' for (default renoise, as `rtidp eval --sampler rti`); stored in --out")
+    k.add_argument("--tail", choices=["repeat", "extrapolate"], default="repeat", help="how the shifted guess's end is filled")
     k.add_argument("--out", default="results/rti_steps.json", help="where to write the chosen step list")
     k.set_defaults(func=cmd_tune_k)
 
@@ -494,9 +579,17 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", default="results/pusht_compare")
     c.add_argument("--skip", action="append", default=[], metavar="ROW",
                    help="leave out a row by its name, e.g. 'DDPM-100, 1 action' (the slowest: 300 x 100 NFE per episode)")
-    c.add_argument("--backend", default="eager", choices=["eager", "jit", "jit-opt", "onnx"],
-                   help="network runtime for the latency columns (scores always use eager PyTorch)")
+    c.add_argument("--backend", default="graph", choices=["graph", "jit", "jit-opt", "onnx", "eager"],
+                   help="how the network and warm steps run, for the rollouts and the latency columns (default graph)")
     c.set_defaults(func=cmd_compare)
+
+    x = sub.add_parser("export", help="write the first prediction and the RTI warm step as ONNX, with an onnxruntime-only runner")
+    add_checkpoint_args(x)
+    add_sampler_args(x)
+    x.set_defaults(sampler="rti")
+    x.add_argument("--out", default="runs/export", help="folder for first.onnx, warm.onnx, policy.json, runner.py")
+    x.add_argument("--threads", type=int, default=2)
+    x.set_defaults(func=cmd_export)
 
     ss = sub.add_parser("search-steps", help="smallest RTI step list whose success is within --tolerance of DP's "
                                               "(bisection over candidates sorted by NFE; evaluations cached)")
@@ -521,8 +614,10 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="per-prediction latency of each sampler beside the bare network forward")
     add_checkpoint_args(b)
     b.add_argument("--batch", type=parse_int_list, default=(1, 10), help="batch sizes, e.g. 1,10")
-    b.add_argument("--backend", type=lambda s: s.split(","), default=["eager"],
-                   help="comma-separated: eager, jit, jit-opt, onnx (each checked against eager)")
+    b.add_argument("--rounds", type=int, default=10, help="alternating rounds of the side-by-side timing")
+    b.add_argument("--backend", type=lambda s: s.split(","), default=["graph", "eager", "paper-loop"],
+                   help="comma-separated: graph (default: traced network + one compiled graph per warm step), jit, jit-opt, "
+                        "onnx, eager (each checked against eager), paper-loop (RTI as the paper's code runs it)")
     b.add_argument("--calls", type=int, default=200, help="timed calls per measurement")
     b.add_argument("--warmup", type=int, default=20)
     b.add_argument("--threads", type=int, default=2)

@@ -18,6 +18,7 @@ from diffusers import DDIMScheduler
 
 from rtidp.control.history import ObsWindow
 from rtidp.sampling.base import EpsFn
+from rtidp.sampling.discrete import snap
 from rtidp.sampling.full import FullSampler
 from rtidp.sampling.noise import Schedule
 from rtidp.sampling.rti import WarmStart
@@ -50,8 +51,12 @@ class RTIController:
     action_start: index of the first executed action in a chunk (default To - 1, as DP and LeRobot).
     first_kind / first_steps: the full denoise (default: DDPM over all train steps; DDIM with the
     scheduler's own step count if `schedule` is a DDIMScheduler).
-    guess, step_kind, discrete_dims, clip_factor: see rtidp.sampling.rti.WarmStart.
+    guess, step_kind, discrete_dims, clip_factor, tail, escalate, escalate_steps: see rtidp.sampling.rti.WarmStart.
     generator: the random stream of every draw (None: torch's global one).
+    ensemble: temporal ensembling (one action per prediction only): the executed action is the average of what
+    the chunks of the last predictions planned for this step, weighted exp(-ensemble * age in steps)
+    (0: plain mean; discrete dims: the weighted majority, snapped to +-1). None: the newest chunk's action.
+    refresh: every `refresh`-th prediction of an episode is a full denoise again (None: only the first).
     """
 
     def __init__(
@@ -75,18 +80,25 @@ class RTIController:
         clip_factor: float | None = None,
         obs_dim: int | None = None,
         generator: torch.Generator | None = None,
+        tail: str = "repeat",
+        escalate: float | None = None,
+        escalate_steps: Sequence[int] | None = None,
+        ensemble: float | None = None,
+        refresh: int | None = None,
     ) -> None:
         if isinstance(schedule, DDIMScheduler) and first_kind is None:
             first_kind = "ddim"
             first_steps = schedule.num_inference_steps if first_steps is None else first_steps
         full = FullSampler(schedule, first_kind or "ddpm", first_steps)
-        warm = None if steps is None else WarmStart(schedule, steps, guess, step_kind, discrete_dims, clip_factor)
+        warm = None if steps is None else WarmStart(schedule, steps, guess, step_kind, discrete_dims, clip_factor,
+                                                    tail, escalate, escalate_steps)
         self._setup(eps, full, warm, n_obs_steps, horizon, action_dim, n_action_steps, obs_to_cond,
-                    chunk_to_action, action_start, obs_dim, generator)
+                    chunk_to_action, action_start, obs_dim, generator, ensemble, discrete_dims, refresh)
 
     def _setup(self, eps: EpsFn, full: FullSampler, warm: WarmStart | None, n_obs_steps: int, horizon: int,
                action_dim: int, n_action_steps: int, obs_to_cond: Callable | None, chunk_to_action: Callable | None,
-               action_start: int | None, obs_dim: int | None, generator: torch.Generator | None) -> None:
+               action_start: int | None, obs_dim: int | None, generator: torch.Generator | None,
+               ensemble: float | None = None, discrete_dims: Sequence[int] = (), refresh: int | None = None) -> None:
         self.eps = eps
         self.full = full  # the full denoise: an episode's first prediction, or every one without warm start
         self.warm = warm
@@ -100,6 +112,14 @@ class RTIController:
                 f"n_action_steps {self.n_action_steps} from action_start {self.action_start} does not fit in the "
                 f"horizon {self.horizon} (at most {self.horizon - self.action_start})"
             )
+        if ensemble is not None:
+            if isinstance(ensemble, bool) or not isinstance(ensemble, (int, float)) or not np.isfinite(ensemble):
+                raise ValueError(f"ensemble must be a finite number (the decay per step of age), got {ensemble!r}")
+            if self.n_action_steps != 1:
+                raise ValueError(f"temporal ensembling executes one action per prediction, got n_action_steps {self.n_action_steps}")
+        self.ensemble = None if ensemble is None else float(ensemble)
+        self.refresh = None if refresh is None else _positive_int("refresh", refresh)
+        self.discrete_dims = tuple(int(d) for d in discrete_dims)
         self.obs_dim = obs_dim
         self.device: torch.device | None = None  # the network's device when known (from_policy): obs must be there
         self.obs_to_cond = obs_to_cond or self._flatten_newest
@@ -120,22 +140,33 @@ class RTIController:
         n_action_steps: int | None = None,
         eps: EpsFn | None = None,
         generator: torch.Generator | None = None,
+        backend: str | None = None,
     ) -> "RTIController":
-        """A controller for an rtidp policy (however it was loaded). spec None: RTI [2,1,0].
+        """A controller for an rtidp policy (however it was loaded). spec None: rtidp.sampling.factory.RTI_DEFAULT.
 
-        n_action_steps None: 1 for RTI, the policy's own (e.g. 8) for ddpm/ddim. eps: a faster stand-in for
-        the policy's network (rtidp.model.runtime.make_eps).
+        n_action_steps None: 1 for RTI, the policy's own (e.g. 8) for ddpm/ddim. backend: how the network and the
+        warm step run (rtidp.deploy.compiled.CONTROLLER_BACKENDS; None: DEFAULT_BACKEND, the compiled graph,
+        checked against eager when built; "eager" for plain PyTorch). eps: a stand-in for the policy's network
+        (then the sampling loop runs in Python; backend must be None or "eager").
         """
-        from rtidp.sampling.factory import SamplerSpec, make_first, make_warm
+        from rtidp.deploy.compiled import DEFAULT_BACKEND, fast_samplers
+        from rtidp.sampling.factory import RTI_DEFAULT, make_first, make_warm
 
-        spec = spec or SamplerSpec("rti")
+        spec = spec or RTI_DEFAULT
         if n_action_steps is None:
             n_action_steps = spec.default_n_action_steps(policy.cfg.data.n_action_steps)
+        if eps is not None:
+            if backend not in (None, "eager"):
+                raise ValueError(f"give eps or backend {backend!r}, not both")
+            first, warm = make_first(spec, policy.cfg.noise), make_warm(spec, policy.cfg.noise, policy.cfg.discrete.dims)
+        else:
+            eps, first, warm = fast_samplers(policy, spec, backend or DEFAULT_BACKEND)
         ctl = cls.__new__(cls)
         ctl._setup(
-            eps or policy.eps, make_first(spec, policy.cfg.noise), make_warm(spec, policy.cfg.noise, policy.cfg.discrete.dims),
+            eps, first, warm,
             policy.n_obs_steps, policy.horizon, policy.sample_dim, n_action_steps, policy.global_cond,
             policy.from_model_space, policy.action_start, policy.cfg.model.obs_dim, generator,
+            spec.ensemble, policy.cfg.discrete.dims, spec.refresh,
         )
         ctl.device = next(policy.model.parameters()).device
         return ctl
@@ -150,17 +181,23 @@ class RTIController:
             self.window.reset()
             self.prev: torch.Tensor | None = None  # (B, T, A) last normalised chunk
             self.has_prev: torch.Tensor | None = None  # (B,) bool: prev holds this env's chunk
+            self.n_warm: torch.Tensor | None = None  # (B,) warm starts since this env's last full denoise
             self.queue: torch.Tensor | None = None  # (B, n_action_steps, A) executable actions
             self.queue_pos: torch.Tensor | None = None  # (B,) next queued action (n_action_steps: empty)
             self.last_predicted: torch.Tensor | None = None  # (B,) bool: who predicted in the last call
             self.last_chunk: torch.Tensor | None = None  # raw chunks of the envs in last_predicted (in their order)
             self.last_nfe = 0.0  # network evaluations per predicting env in the last call
+            self.last_nfe_each: torch.Tensor | None = None  # (n,) evaluations of each env in last_predicted
+            self.plans: torch.Tensor | None = None  # ensemble: (B, L, L, A) executable parts of the last L chunks, newest first
+            self.n_plans: torch.Tensor | None = None  # ensemble: (B,) how many of them belong to the current episode
             return
         m = self._mask(mask)
         self.window.reset(m)
         self.queue_pos = torch.where(m, self.n_action_steps, self.queue_pos)
         if self.has_prev is not None:
             self.has_prev = self.has_prev & ~m
+        if self.n_plans is not None:
+            self.n_plans = torch.where(m.to(self.n_plans.device), 0, self.n_plans)
 
     def _mask(self, mask: Any) -> torch.Tensor:
         m = torch.as_tensor(np.asarray(mask) if not isinstance(mask, torch.Tensor) else mask)
@@ -226,6 +263,20 @@ class RTIController:
         self.queue_pos = torch.full_like(self.queue_pos, self.n_action_steps)  # type: ignore[arg-type]
         return self.queue.clone()  # type: ignore[union-attr]  # never a view of the state the next call updates
 
+    def replan(self, window: torch.Tensor, n_executed: torch.Tensor | int) -> torch.Tensor:
+        """Predict now from a window (B, >=To, O) when `n_executed` (B,) actions of the previous chunk ran since its
+        observation (an asynchronous executor's count, which a late prediction makes > 1); returns the whole
+        executable chunk (B, T, A) (its step `action_start` belongs to the window's newest observation)."""
+        if not isinstance(window, torch.Tensor) or window.ndim != 3 or window.shape[1] < self.n_obs_steps:
+            raise ValueError(f"window must be a (B, >={self.n_obs_steps}, obs_dim) tensor")
+        self._obs(window[:, -1])
+        self._ensure_state(window[:, -1])
+        n = torch.as_tensor(n_executed, dtype=torch.long, device=self.queue_pos.device)  # type: ignore[union-attr]
+        self.queue_pos = n.expand(window.shape[0]).clone()
+        self._predict(window, torch.ones(window.shape[0], dtype=torch.bool, device=window.device))
+        self.queue_pos = torch.full_like(self.queue_pos, self.n_action_steps)
+        return self.last_chunk.clone()  # type: ignore[union-attr]
+
     def _ensure_state(self, o: torch.Tensor) -> None:
         if self.queue_pos is not None and self.queue_pos.shape[0] != o.shape[0]:
             raise ValueError(f"observation batch of {o.shape[0]} environments but the controller holds "
@@ -234,6 +285,7 @@ class RTIController:
             B = o.shape[0]
             self.queue_pos = torch.full((B,), self.n_action_steps, dtype=torch.long, device=o.device)
             self.has_prev = torch.zeros(B, dtype=torch.bool, device=o.device)
+            self.n_warm = torch.zeros(B, dtype=torch.long, device=o.device)
 
     def _predict(self, window: torch.Tensor, need: torch.Tensor) -> None:
         """Predict the chunks of the environments in `need`: warm starts first, then full denoises."""
@@ -246,21 +298,26 @@ class RTIController:
         warm = torch.zeros(n, dtype=torch.bool, device=need.device)
         if self.warm is not None and self.prev is not None:
             warm = self.has_prev if everyone else self.has_prev[idx]  # type: ignore[index]
+            if self.refresh is not None:
+                warm = warm & ((self.n_warm if everyone else self.n_warm[idx]) < self.refresh - 1)  # type: ignore[index]
         executed = self.queue_pos if everyone else self.queue_pos[idx]  # type: ignore[index]
         g = self.generator
         if bool(warm.all()):
             prev = self.prev if everyone else self.prev[idx]  # type: ignore[index]
-            out = self.warm(self.eps, prev, executed, cond, g)  # type: ignore[misc]
+            out, nfe = self.warm.run(self.eps, prev, executed, cond, g)  # type: ignore[union-attr]
         elif not bool(warm.any()):
             out = self.full.sample(self.eps, cond, shape, g)
+            nfe = torch.full((n,), float(self.full.nfe))
         else:
             out = torch.empty(shape, dtype=cond.dtype, device=cond.device)
+            nfe = torch.full((n,), float(self.full.nfe))
             w = torch.nonzero(warm).flatten()
             f = torch.nonzero(~warm).flatten()
-            out[w] = self.warm(self.eps, self.prev[idx[w]], executed[w], cond[w], g)  # type: ignore[index, misc]
+            out[w], nfe[w.cpu()] = self.warm.run(self.eps, self.prev[idx[w]], executed[w], cond[w], g)  # type: ignore[index, union-attr]
             out[f] = self.full.sample(self.eps, cond[f], (len(f), *shape[1:]), g)
-        n_warm = int(warm.sum())
-        self.last_nfe = (n_warm * (self.warm.nfe if self.warm else 0) + (n - n_warm) * self.full.nfe) / n
+        self.n_warm[idx] = torch.where(warm, self.n_warm[idx] + 1, 0)  # type: ignore[index]
+        self.last_nfe_each = nfe
+        self.last_nfe = float(nfe.mean())
         chunk = self.chunk_to_action(out)
         if not torch.isfinite(chunk).all():
             raise FloatingPointError(
@@ -275,6 +332,8 @@ class RTIController:
                 self.prev[idx] = out  # type: ignore[index]
                 self.has_prev[idx] = True  # type: ignore[index]
         acts = chunk[:, self.action_start : self.action_start + self.n_action_steps]
+        if self.ensemble is not None:
+            acts = self._ensembled(chunk, idx, everyone)
         if everyone:
             self.queue = acts
             self.queue_pos = torch.zeros_like(self.queue_pos)  # type: ignore[arg-type]
@@ -285,3 +344,22 @@ class RTIController:
             self.queue_pos[idx] = 0
         self.last_chunk = chunk
         self.last_predicted = need
+
+    def _ensembled(self, chunk: torch.Tensor, idx: torch.Tensor, everyone: bool) -> torch.Tensor:
+        """Record the new chunks of envs `idx` and return their ensembled action for this step (n, 1, A)."""
+        plan = chunk[:, self.action_start :]  # (n, L, A): this step's action first
+        B, (L, A) = self.queue_pos.shape[0], plan.shape[1:]  # type: ignore[union-attr]
+        if self.plans is None or self.plans.shape != (B, L, L, A) or self.plans.dtype != plan.dtype:
+            self.plans = torch.zeros((B, L, L, A), dtype=plan.dtype, device=plan.device)
+            self.n_plans = torch.zeros(B, dtype=torch.long, device=plan.device)
+        rows = idx if not everyone else torch.arange(B, device=plan.device)
+        self.plans[rows] = torch.cat([plan[:, None], self.plans[rows, :-1]], dim=1)
+        self.n_plans[rows] = (self.n_plans[rows] + 1).clamp(max=L)  # type: ignore[index]
+        age = torch.arange(L, device=plan.device)
+        # the chunk predicted `age` steps ago planned this step at its index `age`
+        planned = self.plans[rows][:, age, age]  # (n, L, A)
+        w = torch.exp(-self.ensemble * age.to(plan.dtype))[None, :] * (age[None, :] < self.n_plans[rows][:, None])  # type: ignore[operator, index]
+        act = (w[:, :, None] * planned).sum(1) / w.sum(1, keepdim=True)
+        if self.discrete_dims:
+            act = snap(act, self.discrete_dims)
+        return act[:, None]

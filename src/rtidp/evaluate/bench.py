@@ -64,22 +64,39 @@ def _forward_ms(policy: DiffusionPolicy, eps: EpsFn, obs: torch.Tensor, n_calls:
     return _timed(lambda: eps(x, t, cond), n_calls, warmup)
 
 
+PAPER_LOOP = "paper-loop"
+"""A bench 'backend' that times RTI as the paper's code runs it (rtidp.evaluate.paper_loop), eager PyTorch."""
+
+
+def _paper_ms(policy: DiffusionPolicy, spec: SamplerSpec, obs: torch.Tensor, n_calls: int, warmup: int,
+              seed: int) -> tuple[list[float], list[float]]:
+    from rtidp.evaluate.paper_loop import PaperRTILoop
+
+    loop = PaperRTILoop(policy, spec.rti_steps)
+    g = torch.Generator().manual_seed(seed)
+    loop.predict(obs, g)  # the full denoise, untimed
+    return _timed(lambda: loop.predict(obs, g), n_calls, warmup), [float(len(spec.rti_steps))] * n_calls
+
+
 def _predict_ms(
-    policy: DiffusionPolicy, spec: SamplerSpec, eps: EpsFn, obs: torch.Tensor, n_calls: int, warmup: int, seed: int
+    policy: DiffusionPolicy, spec: SamplerSpec, backend: str, obs: torch.Tensor, n_calls: int, warmup: int, seed: int
 ) -> tuple[list[float], list[float]]:
     """Per-call milliseconds and NFE of steady-state predictions through the controller (RTI: warm starts only).
 
     Each call hands the controller the newest observation of `obs` and gets one action back, predicting every
     time (one action per prediction), so RTI's warm start continues the chunk after one executed action.
     """
-    ctl = RTIController.from_policy(policy, spec, n_action_steps=1, eps=eps,
+    if backend == PAPER_LOOP:
+        return _paper_ms(policy, spec, obs, n_calls, warmup, seed)
+    ctl = RTIController.from_policy(policy, spec, n_action_steps=1, backend=backend,
                                     generator=torch.Generator().manual_seed(seed))
     newest = obs[:, -1]
     ctl.select_action(newest)  # RTI's full denoise, untimed
     nfe: list[float] = []
     ms = _timed(lambda: ctl.select_action(newest), n_calls, warmup, lambda: nfe.append(ctl.last_nfe))
     nfe = nfe[warmup:]
-    if spec.kind == "rti" and any(n != len(spec.rti_steps) for n in nfe):
+    fixed = spec.refresh is None and spec.escalate is None  # else the NFE of a warm prediction varies by design
+    if spec.kind == "rti" and fixed and any(n != len(spec.rti_steps) for n in nfe):
         raise RuntimeError(f"{spec.label}: a timed call was not a warm start (NFE {sorted(set(nfe))})")
     return ms, nfe
 
@@ -88,7 +105,7 @@ def bench(
     policy: DiffusionPolicy,
     specs: Sequence[SamplerSpec],
     batches: Sequence[int] = (1, 10),
-    backend: str = "eager",
+    backend: str = "graph",
     n_calls: int = 200,
     warmup: int = 20,
     obs: torch.Tensor | None = None,
@@ -99,10 +116,15 @@ def bench(
     overhead = pred_ms_median / (nfe * forward_ms_median): 1 means the network is all the cost.
     speedup_vs_first_spec: the first spec's pred_ms_median over this one's, at the same batch.
     obs: real observation histories (N, To, O); None: random ones.
+    backend: a controller backend (rtidp.deploy.compiled.CONTROLLER_BACKENDS; its forward column is the network
+    alone, traced for 'graph') or 'paper-loop' (RTI specs only: the paper's eager loop; forward: eager).
     """
     if not specs:
         raise ValueError("bench needs at least one sampler spec")
-    eps = make_eps(policy, backend, batch_sizes=tuple(batches))
+    if backend == PAPER_LOOP:  # the paper's loop runs its own method only: raw-guess RTI
+        specs = [s for s in specs if s.kind == "rti" and s.guess == "raw"]
+    net = {"graph": "jit", PAPER_LOOP: "eager"}.get(backend, backend)
+    eps = make_eps(policy, net, batch_sizes=tuple(batches))
     rows: list[dict[str, Any]] = []
     with torch.inference_mode():
         for b in batches:
@@ -110,7 +132,9 @@ def bench(
             fwd = _forward_ms(policy, eps, o, n_calls, warmup, seed)
             first = None
             for spec in specs:
-                ms, nfe = _predict_ms(policy, spec, eps, o, n_calls, warmup, seed)
+                slow = spec.kind != "rti" and (spec.num_inference_steps or policy.cfg.noise.num_train_timesteps) >= 50
+                calls = max(20, n_calls // 5) if slow else n_calls  # a full DDPM call is ~30 warm ones
+                ms, nfe = _predict_ms(policy, spec, backend, o, calls, min(warmup, calls), seed)
                 row = {
                     "sampler": spec.label,
                     "batch": b,
@@ -126,6 +150,77 @@ def bench(
                 row["speedup_vs_first_spec"] = first["pred_ms_median"] / row["pred_ms_median"]
                 rows.append(row)
     return rows
+
+
+def interleaved(policy: DiffusionPolicy, contenders: Sequence[tuple[str, SamplerSpec]], obs: torch.Tensor,
+                rounds: int = 10, calls: int = 20, warmup: int = 5, seed: int = 0) -> list[dict[str, Any]]:
+    """Steady-state prediction latency of (backend, spec) contenders at batch 1, timed in alternating rounds of
+    `calls` calls each so that a slower or faster stretch of a shared machine hits every contender alike.
+
+    One row per contender: median / p90 ms over all rounds and the speed-up against the first contender.
+    """
+    o = _observations(policy, obs, 1, seed)
+    newest = o[:, -1]
+    runners: list[Callable[[], Any]] = []
+    for backend, spec in contenders:
+        if backend == PAPER_LOOP:
+            from rtidp.evaluate.paper_loop import PaperRTILoop
+
+            loop = PaperRTILoop(policy, spec.rti_steps)
+            g = torch.Generator().manual_seed(seed)
+            loop.predict(o, g)
+            runners.append(lambda loop=loop, g=g: loop.predict(o, g))
+        else:
+            ctl = RTIController.from_policy(policy, spec, n_action_steps=1, backend=backend,
+                                            generator=torch.Generator().manual_seed(seed))
+            ctl.select_action(newest)
+            runners.append(lambda ctl=ctl: ctl.select_action(newest))
+    times: list[list[float]] = [[] for _ in contenders]
+    with torch.inference_mode():
+        for run in runners:
+            _timed(run, 0, warmup)
+        for _ in range(rounds):
+            for i, run in enumerate(runners):
+                times[i] += _timed(run, calls, 0)
+    rows = []
+    for (backend, spec), ms in zip(contenders, times):
+        rows.append({"sampler": spec.label, "backend": backend, "batch": 1, "calls": len(ms), "nfe": len(spec.rti_steps),
+                     "pred_ms_median": float(np.median(ms)), "pred_ms_p90": float(np.percentile(ms, 90))})
+    for r in rows:
+        r["speedup_vs_first"] = rows[0]["pred_ms_median"] / r["pred_ms_median"]
+    return rows
+
+
+def startup(policy: DiffusionPolicy, spec: SamplerSpec, backend: str = "graph") -> dict[str, float]:
+    """Seconds from nothing to the first warm-start action at batch 1: building the controller (network trace),
+    its first call (the full denoise) and its first warm call (the compiled warm step: traced into an empty
+    compile cache, then loaded from it)."""
+    import os
+    import tempfile
+
+    from rtidp.deploy.compiled import CACHE_ENV
+
+    out: dict[str, float] = {}
+    old = os.environ.get(CACHE_ENV)
+    newest = _observations(policy, None, 1, 0)[:, -1]
+    try:
+        with tempfile.TemporaryDirectory(prefix="rtidp-startup-") as tmp:
+            os.environ[CACHE_ENV] = tmp
+            for cache in ("cold", "warm"):
+                t0 = time.perf_counter()
+                ctl = RTIController.from_policy(policy, spec, n_action_steps=1, backend=backend)
+                t1 = time.perf_counter()
+                ctl.select_action(newest)
+                t2 = time.perf_counter()
+                ctl.select_action(newest)
+                t3 = time.perf_counter()
+                out[f"{cache}_build_s"], out[f"{cache}_first_call_s"], out[f"{cache}_first_warm_call_s"] = t1 - t0, t2 - t1, t3 - t2
+    finally:
+        if old is None:
+            os.environ.pop(CACHE_ENV, None)
+        else:
+            os.environ[CACHE_ENV] = old
+    return out
 
 
 def format_bench(rows: Sequence[dict[str, Any]]) -> str:

@@ -7,13 +7,14 @@ rtidp.evaluate.bench at batch 1 on real dataset observations, so both are the pu
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
 from tqdm import tqdm
 
+from rtidp.evaluate.metrics import nfe_histogram_text
 from rtidp.evaluate.rollout import EvalConfig, evaluate, group_per_worker
 from rtidp.sampling.factory import SamplerSpec
 from rtidp.sampling.rti import parse_steps
@@ -40,19 +41,22 @@ def default_clip_factor(cfg: "PolicyConfig") -> float | None:
     return RTI_CLIP_FACTOR if cfg.discrete.dims and not cfg.discrete.scale_factor else None
 
 
-def default_rows(auto_steps: list[int] | None, cfg: "PolicyConfig | None" = None) -> list[Row]:
-    """The rows `rtidp compare` runs without --rows: Push-T's sampler sweep, or DP and RTI [2,1,0] on another task.
+def default_rows(auto: SamplerSpec | list[int] | None, cfg: "PolicyConfig | None" = None) -> list[Row]:
+    """The rows `rtidp compare` runs without --rows: Push-T's sampler sweep, or DP and RTI on another task.
 
     cfg: the compared policy's config (None: Push-T). On another task the RTI rows clip the guess's discrete
     dims (RTI-clip, factor 10) when the policy has discrete dims and no scale_factor.
-    auto_steps: `rtidp tune-k`'s list, added as one more RTI row.
+    auto: `rtidp tune-k`'s warm start (a spec, or its step list with the paper's raw guess), one more RTI row.
     """
+    from rtidp.sampling.factory import RTI_CHUNKED, RTI_CLOSED
+
     dp = Row("DP (DDPM-100, 8 actions)", SamplerSpec("ddpm"), 8)
     clip = None
     if cfg is not None and cfg.task != PUSHT:
         clip = default_clip_factor(cfg)
         rti = "RTI-clip" if clip else "RTI"
-        rows = [dp, Row(f"{rti} [2,1,0]", SamplerSpec("rti", rti_steps=(2, 1, 0), clip_factor=clip), 1)]
+        rows = [dp, Row(f"{rti} [2,1,0]", SamplerSpec("rti", rti_steps=(2, 1, 0), clip_factor=clip), 1),
+                Row(f"{rti} [30,15,7,3,0] renoise, 8 actions (default)", replace(RTI_CHUNKED, clip_factor=clip), 8)]
     else:
         rti = "RTI"
         rows = [
@@ -60,11 +64,17 @@ def default_rows(auto_steps: list[int] | None, cfg: "PolicyConfig | None" = None
             Row("DDPM-100, 1 action", SamplerSpec("ddpm"), 1),
             Row("DDIM-3 cold, 1 action", SamplerSpec("ddim", 3), 1),
             Row("DDIM-10 cold, 1 action", SamplerSpec("ddim", 10), 1),
-            Row("RTI [2,1,0]", SamplerSpec("rti", rti_steps=(2, 1, 0)), 1),
-            Row("RTI [3,1,0]", SamplerSpec("rti", rti_steps=(3, 1, 0)), 1),
+            Row("RTI [2,1,0] (the paper's: raw guess)", SamplerSpec("rti", rti_steps=(2, 1, 0)), 1),
+            Row("RTI [2,1,0] renoise", SamplerSpec("rti", rti_steps=(2, 1, 0), guess="renoise"), 1),
+            Row("RTI [2,1,0] renoise, adaptive (> 0.0285: [10,5,0])",
+                SamplerSpec("rti", rti_steps=(2, 1, 0), guess="renoise", escalate=0.0285, escalate_steps=(10, 5, 0)), 1),
+            Row("RTI [2,1,0] renoise, refresh 16 (closed loop)", RTI_CLOSED, 1),
+            Row("RTI [30,15,7,3,0] renoise, 8 actions (default)", RTI_CHUNKED, 8),
         ]
-    if auto_steps is not None:
-        rows.append(Row(f"{rti} auto K'={auto_steps[0]}", SamplerSpec("rti", rti_steps=tuple(auto_steps), clip_factor=clip), 1))
+    if auto is not None:
+        spec = auto if isinstance(auto, SamplerSpec) else SamplerSpec("rti", rti_steps=tuple(auto))
+        spec = replace(spec, clip_factor=clip) if clip else spec
+        rows.append(Row(f"{rti} auto K'={spec.rti_steps[0]} ({spec.guess})", spec, 1))
     return rows
 
 
@@ -85,8 +95,9 @@ def row_to_json(row: Row) -> dict[str, Any]:
     default = SamplerSpec(row.spec.kind).to_dict()
     keep = {"kind", "rti_steps"} if row.spec.kind == "rti" else {"kind"}
     spec = {k: v for k, v in row.spec.to_dict().items() if k in keep or v != default[k]}
-    if "rti_steps" in spec:
-        spec["rti_steps"] = list(spec["rti_steps"])
+    for key in ("rti_steps", "escalate_steps"):
+        if spec.get(key) is not None:
+            spec[key] = list(spec[key])
     d: dict[str, Any] = {"name": row.name, "sampler": spec, "n_action_steps": row.n_action_steps}
     if row.checkpoint is not None:
         d["checkpoint"] = row.checkpoint
@@ -123,15 +134,17 @@ def row_from_json(obj: Any, where: str) -> Row:
     if "kind" not in sampler:
         raise bad("sampler.kind", "is missing (ddpm, ddim or rti)")
     spec_kw = dict(sampler)
-    if "rti_steps" in spec_kw:
-        steps = spec_kw["rti_steps"]
+    for key in ("rti_steps", "escalate_steps"):
+        if spec_kw.get(key) is None:
+            continue
+        steps = spec_kw[key]
         if not isinstance(steps, list):
-            raise bad("sampler.rti_steps", f"must be a list of integers like [2, 1, 0], got {steps!r}")
+            raise bad(f"sampler.{key}", f"must be a list of integers like [2, 1, 0], got {steps!r}")
         try:
-            spec_kw["rti_steps"] = tuple(parse_steps(steps, 2**31))  # the policy's bound: check_rows
+            spec_kw[key] = tuple(parse_steps(steps, 2**31))  # the policy's bound: check_rows
         except (TypeError, ValueError) as e:
-            raise bad("sampler.rti_steps", f"is invalid: {e}") from None
-    for key in ("kind", "guess", "step_kind", "first_kind"):
+            raise bad(f"sampler.{key}", f"is invalid: {e}") from None
+    for key in ("kind", "guess", "step_kind", "first_kind", "tail", "execute"):
         if key in spec_kw and not isinstance(spec_kw[key], str):
             raise bad(f"sampler.{key}", f"must be a string, got {spec_kw[key]!r}")
     try:
@@ -175,7 +188,7 @@ def check_rows(rows: list[Row], checkpoint: str, trust_pickle: bool = False, loa
         if ckpt not in policies:
             policies[ckpt] = load_policy_any(ckpt, trust_pickle)
         try:
-            RTIController.from_policy(policies[ckpt], r.spec, r.n_action_steps)
+            RTIController.from_policy(policies[ckpt], r.spec, r.n_action_steps, backend="eager")
         except ValueError as e:
             raise RowsFileError(f"row {r.name!r} does not suit its policy {ckpt}: {e}") from None
 
@@ -207,7 +220,7 @@ def compare(
     threads: int = 2,
     max_steps: int | None = None,
     progress: bool = True,
-    backend: str = "eager",
+    backend: str = "graph",
     trust_pickle: bool = False,
 ) -> list[dict[str, Any]]:
     """Evaluate every row on the same seeds, then time each at batch 1; returns one result dict per row."""
@@ -221,7 +234,7 @@ def compare(
         bar.set_postfix_str(row.name)
         cfg = EvalConfig(checkpoint=row.checkpoint or checkpoint, sampler=row.spec, n_episodes=n_episodes,
                          seed_start=seed_start, n_action_steps=row.n_action_steps, workers=workers, batch=batch,
-                         max_steps=max_steps, trust_pickle=trust_pickle)
+                         max_steps=max_steps, trust_pickle=trust_pickle, backend=backend)
         summary = evaluate(cfg, progress=False)
         bar.update(n_episodes)
         results.append({"name": row.name, "checkpoint": cfg.checkpoint, "score": summary.to_json()})
@@ -250,15 +263,20 @@ def format_markdown(results: list[dict[str, Any]], header: str = "") -> str:
     lines = [header] if header else []
     lines += [
         "| sampler |" + (" policy |" if with_policy else "")
-        + " actions/pred | score (mean ± std) | success | NFE/pred (steady) | pred ms median | pred ms p90 | speed-up vs DP |",
-        "|---|" + ("---|" if with_policy else "") + "---:|---:|---:|---:|---:|---:|---:|",
+        + " actions/pred | score (mean ± std) | success | NFE/pred (steady) | NFE/action | NFE distribution (all predictions) "
+        "| pred ms median | pred ms p90 | speed-up vs DP |",
+        "|---|" + ("---|" if with_policy else "") + "---:|---:|---:|---:|---:|---|---:|---:|---:|",
     ]
     for r in results:
         s, lat = r["score"], r["latency"]
         policy = f" {Path(r['checkpoint']).stem} |" if with_policy else ""
+        hist = s.get("nfe_histogram") or {}
+        spread = nfe_histogram_text(hist) if len(hist) > 2 or any(int(k) not in (100, round(lat["nfe"])) for k in hist) else "-"
+        per_action = (s.get("nfe_per_prediction") or lat["nfe"]) / s["n_action_steps"]
+        nfe = f"{lat['nfe']:.1f}".removesuffix(".0")
         lines.append(
             f"| {r['name']} |{policy} {s['n_action_steps']} | {s['score_mean']:.3f} ± {s['score_std']:.3f} | "
-            f"{s['success_rate']:.2f} | {lat['nfe']:.0f} | {lat['pred_ms_median']:.2f} | "
+            f"{s['success_rate']:.2f} | {nfe} | {per_action:.2f} | {spread} | {lat['pred_ms_median']:.2f} | "
             f"{lat['pred_ms_p90']:.2f} | {'-' if r['speedup_vs_dp'] is None else format(r['speedup_vs_dp'], '.1f') + 'x'} |"
         )
     return "\n".join(lines) + "\n"

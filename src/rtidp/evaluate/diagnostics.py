@@ -109,7 +109,7 @@ class CanTrace:
     def start(self, i: int, obs: np.ndarray) -> None:
         self.last[i], self.z0[i] = obs, obs[CAN_Z]
 
-    def step(self, i: int, action: np.ndarray, obs: np.ndarray) -> None:
+    def step(self, i: int, action: np.ndarray, obs: np.ndarray, reward: float = 0.0) -> None:
         if np.isnan(self.close_dist[i]) and action[-1] > 0:
             self.close_dist[i] = np.linalg.norm(self.last[i][CAN_TO_EEF])
         self.grip[i].append(float(action[-1]))

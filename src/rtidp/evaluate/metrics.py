@@ -30,6 +30,10 @@ def summarise(cfg: "EvalConfig", results: list[EpisodeGroup], discrete_strategy:
     scores = np.array([e.score for e in episodes])
     lat = [x for r in results for x in r.latencies_s]
     nfe = [x for r in results for x in r.nfes]
+    hist: dict[int, int] = {}
+    for r in results:
+        for k, v in r.nfe_counts.items():
+            hist[int(k)] = hist.get(int(k), 0) + v
     return EvalSummary(**{
         "sampler": cfg.sampler.label,
         "sampler_spec": cfg.sampler.to_dict(),
@@ -55,7 +59,16 @@ def summarise(cfg: "EvalConfig", results: list[EpisodeGroup], discrete_strategy:
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
         "torch": torch.__version__,
         "episodes": [dict(e.__dict__) for e in episodes],
+        "nfe_histogram": {str(k): hist[k] for k in sorted(hist)},
     })
+
+
+def nfe_histogram_text(hist: dict[str, int]) -> str:
+    """'3: 91%, 6: 8%, 100: 1%' — the share of predictions at each NFE."""
+    total = sum(hist.values())
+    if not total:
+        return "-"
+    return ", ".join(f"{k}: {100 * v / total:.1f}%" for k, v in sorted(hist.items(), key=lambda kv: int(kv[0])))
 
 
 def format_summary(summary: EvalSummary) -> str:
@@ -68,6 +81,7 @@ def format_summary(summary: EvalSummary) -> str:
         ("success rate", f"{s['success_rate']:.2f}"),
         ("actions/prediction", str(s["n_action_steps"])),
         ("NFE/prediction", f"{s['nfe_per_prediction']:.1f}" if s["nfe_per_prediction"] is not None else "-"),
+        ("NFE histogram", nfe_histogram_text(s.get("nfe_histogram") or {})),
         (
             "prediction ms",
             f"median {s['latency_ms_median']:.2f}, p90 {s['latency_ms_p90']:.2f}, max {s['latency_ms_max']:.2f} "

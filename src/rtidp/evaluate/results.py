@@ -23,6 +23,7 @@ class EpisodeGroup:
     latencies_s: list[float]  # wall time of each timed prediction (one controller call that predicted)
     nfes: list[float]  # network evaluations per environment of the same predictions
     batch: int
+    nfe_counts: dict[int, int] = field(default_factory=dict)  # env predictions by their network evaluations
 
 
 @dataclass
@@ -56,6 +57,7 @@ class EvalSummary:
     torch: str
     episodes: list[dict[str, Any]] = field(default_factory=list)
     eval_wall_time_s: float | None = None
+    nfe_histogram: dict[str, int] = field(default_factory=dict)  # every env prediction (first ones too) by its NFE
 
     @property
     def mean_steps(self) -> float:

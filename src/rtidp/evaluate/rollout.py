@@ -46,6 +46,7 @@ class EvalConfig:
     video_dir: str | None = None
     video_episodes: int = 2
     trust_pickle: bool = False  # diffusion_policy .ckpt: admit globals outside the allowlist
+    backend: str = "graph"  # rtidp.deploy.compiled.CONTROLLER_BACKENDS; the default is checked against eager when built
 
     def __post_init__(self) -> None:
         def positive(name: str, v: object, low: int = 1, optional: bool = False) -> None:
@@ -63,6 +64,10 @@ class EvalConfig:
         positive("warmup_calls", self.warmup_calls, 0)
         positive("threads_per_worker (--threads)", self.threads_per_worker, optional=True)
         positive("video_episodes (--video-episodes)", self.video_episodes, 0)
+        from rtidp.deploy.compiled import CONTROLLER_BACKENDS
+
+        if self.backend not in CONTROLLER_BACKENDS:
+            raise ValueError(f"backend must be one of {CONTROLLER_BACKENDS}, got {self.backend!r}")
         if self.start not in ("dp", "gym"):
             raise ValueError(f"start must be 'dp' or 'gym', got {self.start!r}")
 
@@ -82,7 +87,7 @@ class EpisodeObserver(Protocol):
     """Watches the episodes of run_group, for diagnostics beyond score and length (e.g. rtidp.evaluate.diagnostics.CanTrace)."""
 
     def start(self, i: int, obs: np.ndarray) -> None: ...  # episode i's first observation
-    def step(self, i: int, action: np.ndarray, obs: np.ndarray) -> None: ...  # one executed action, the obs after it
+    def step(self, i: int, action: np.ndarray, obs: np.ndarray, reward: float) -> None: ...  # one executed action, the obs and reward after it
     def finish(self, i: int, env: Any) -> None: ...  # episode i is over; its env is still open
 
 
@@ -108,6 +113,7 @@ def run_group(policy: DiffusionPolicy, controller: RTIController, seeds: list[in
     scores, steps = np.zeros(n), np.zeros(n, dtype=int)
     done = np.zeros(n, dtype=bool)
     latencies, nfes = [], []
+    nfe_counts: dict[int, int] = {}
     calls = 0
     while not done.all():
         t0 = time.perf_counter()
@@ -118,13 +124,17 @@ def run_group(policy: DiffusionPolicy, controller: RTIController, seeds: list[in
             if latency_warmed_up or calls > cfg.warmup_calls:
                 latencies.append(dt)
                 nfes.append(controller.last_nfe)
+            who = torch.nonzero(controller.last_predicted).flatten().tolist()
+            for i, k in zip(who, controller.last_nfe_each.round().long().tolist()):  # type: ignore[union-attr]
+                if not done[i]:  # finished episodes still ride along in the batch
+                    nfe_counts[k] = nfe_counts.get(k, 0) + 1
         for i, env in enumerate(envs):
             if done[i]:
                 continue
             o, reward, terminated, truncated, _ = env.step(action[i])
             obs[i] = o
             if observer is not None:
-                observer.step(i, action[i], o)
+                observer.step(i, action[i], o, float(reward))
             scores[i] = max(scores[i], float(reward))
             steps[i] += 1
             if i in video_idx:
@@ -137,7 +147,7 @@ def run_group(policy: DiffusionPolicy, controller: RTIController, seeds: list[in
             observer.finish(i, env)
         env.close()
     episodes = [EpisodeResult(s, float(scores[i]), bool(scores[i] >= 1.0), int(steps[i])) for i, s in enumerate(seeds)]
-    return EpisodeGroup(episodes, latencies, nfes, n)
+    return EpisodeGroup(episodes, latencies, nfes, n, nfe_counts)
 
 
 def write_video(path: Path, frames: list[np.ndarray], fps: int = 10) -> None:
@@ -157,7 +167,7 @@ def _init_worker(cfg: EvalConfig) -> None:
     try:
         torch.set_num_threads(cfg.threads())
         policy = load_policy_any(cfg.checkpoint, cfg.trust_pickle)
-        controller = RTIController.from_policy(policy, cfg.sampler, cfg.n_action_steps)
+        controller = RTIController.from_policy(policy, cfg.sampler, cfg.n_action_steps, backend=cfg.backend)
         _WORKER.update(cfg=cfg, policy=policy, controller=controller, calls=0, error=None)
     except Exception as e:  # noqa: BLE001 - re-raised in _work
         _WORKER.update(error=e)
@@ -177,7 +187,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> EvalSummary:
     if cfg.n_episodes < 1:
         raise ValueError("n_episodes must be >= 1")
     policy = load_policy_any(cfg.checkpoint, cfg.trust_pickle)  # validate before spawning workers
-    RTIController.from_policy(policy, cfg.sampler, cfg.n_action_steps)  # sampler and action slice valid for this policy
+    RTIController.from_policy(policy, cfg.sampler, cfg.n_action_steps, backend="eager")  # sampler, action slice valid
     from rtidp.envs.registry import available_tasks
 
     if policy.cfg.task not in available_tasks():

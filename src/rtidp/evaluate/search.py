@@ -273,5 +273,8 @@ def save_search(result: SearchResult, path: str | Path, num_train_timesteps: int
     """Write the result as JSON that rtidp.theory.tune.load_steps (`rtidp eval --rti-steps-file`) reads."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {**result.to_json(), "num_train_timesteps": int(num_train_timesteps)}
+    spec = result.settings.rti_spec(result.chosen)
+    payload = {**result.to_json(), "num_train_timesteps": int(num_train_timesteps),
+               "sampler": {"guess": spec.guess, "clip_factor": spec.clip_factor},
+               "n_action_steps": result.settings.n_action_steps}
     path.write_text(json.dumps(payload, indent=2) + "\n")

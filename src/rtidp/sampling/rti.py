@@ -21,22 +21,37 @@ from rtidp.sampling.full import step_fn
 from rtidp.sampling.noise import Schedule, ddim_scheduler, ddpm_scheduler, num_train_timesteps
 
 GUESS_MODES = ("raw", "renoise")
+TAILS = ("repeat", "extrapolate")
 STEP_KINDS = ("ddpm", "ddim")
 
 
-def shift_chunk(chunk: torch.Tensor, n: int | torch.Tensor) -> torch.Tensor:
-    """Drop the first n steps of a (B, T, A) chunk and repeat its last step n times at the end.
+def _tail(chunk: torch.Tensor, n: int, tail: str) -> torch.Tensor:
+    """n steps to append after a (B, T, A) chunk: its last step repeated, or continued at its last velocity
+    (clamped to the normalised range [-1, 1])."""
+    last = chunk[:, -1:]
+    if tail == "repeat" or chunk.shape[1] < 2:
+        return last.expand(-1, n, -1)
+    k = torch.arange(1, n + 1, device=chunk.device, dtype=chunk.dtype)[None, :, None]
+    return (last + k * (last - chunk[:, -2:-1])).clamp(-1.0, 1.0)
+
+
+def shift_chunk(chunk: torch.Tensor, n: int | torch.Tensor, tail: str = "repeat") -> torch.Tensor:
+    """Drop the first n steps of a (B, T, A) chunk and fill n steps at the end: the last step repeated
+    (tail 'repeat', the paper's) or linearly extrapolated from the last two (tail 'extrapolate').
 
     `n` is one count for every row, or a (B,) tensor of counts, one per environment.
     """
+    if tail not in TAILS:
+        raise ValueError(f"tail must be one of {TAILS}, got {tail!r}")
     if isinstance(n, torch.Tensor) and n.ndim > 0:
         if n.shape != (chunk.shape[0],):
             raise ValueError(f"per-row shift counts must have shape ({chunk.shape[0]},), got {tuple(n.shape)}")
         if bool((n == n[0]).all()):
-            return shift_chunk(chunk, int(n[0]))
+            return shift_chunk(chunk, int(n[0]), tail)
         T = chunk.shape[1]
-        idx = (torch.arange(T, device=chunk.device)[None, :] + n.to(chunk.device).long()[:, None]).clamp(0, T - 1)
-        return torch.gather(chunk, 1, idx[:, :, None].expand(-1, -1, chunk.shape[2]))
+        full = torch.cat([chunk, _tail(chunk, T, tail)], dim=1)
+        idx = (torch.arange(T, device=chunk.device)[None, :] + n.to(chunk.device).long()[:, None]).clamp(0, 2 * T - 1)
+        return torch.gather(full, 1, idx[:, :, None].expand(-1, -1, chunk.shape[2]))
     n = int(n)
     if n < 0:
         raise ValueError(f"cannot shift a chunk by a negative count ({n})")
@@ -44,8 +59,7 @@ def shift_chunk(chunk: torch.Tensor, n: int | torch.Tensor) -> torch.Tensor:
         return chunk
     T = chunk.shape[1]
     n = min(n, T)
-    tail = chunk[:, -1:].expand(-1, n, -1)
-    return torch.cat([chunk[:, n:], tail], dim=1)
+    return torch.cat([chunk[:, n:], _tail(chunk, n, tail)], dim=1)
 
 
 def parse_steps(steps: Sequence[int], num_train_timesteps: int) -> list[int]:
@@ -77,7 +91,12 @@ class WarmStart:
     """The warm prediction of RTI: guess from the previous chunk, then `len(steps)` reverse steps.
 
     schedule: a NoiseConfig or a diffusers scheduler object (its betas are used; the warm steps run
-    DDPM or DDIM by `step_kind`). discrete_dims + clip_factor: RTI-clip's snap of the guess.
+    DDPM or DDIM by `step_kind`). tail: how the shifted chunk's end is filled (see shift_chunk).
+    discrete_dims + clip_factor: RTI-clip's snap of the guess.
+    escalate + escalate_steps (adaptive RTI): after the first warm step, an environment whose plan the
+    denoiser wants to move by more than `escalate` (rms over the chunk, normalised units, of the one-step
+    clean estimate minus the shifted chunk) is redone from the shifted chunk re-noised to
+    escalate_steps[0] over `escalate_steps`; the others finish the short list.
     """
 
     def __init__(
@@ -88,21 +107,38 @@ class WarmStart:
         step_kind: str = "ddpm",
         discrete_dims: Sequence[int] = (),
         clip_factor: float | None = None,
+        tail: str = "repeat",
+        escalate: float | None = None,
+        escalate_steps: Sequence[int] | None = None,
     ) -> None:
         if guess not in GUESS_MODES:
             raise ValueError(f"guess must be one of {GUESS_MODES}, got {guess!r}")
         if step_kind not in STEP_KINDS:
             raise ValueError(f"unknown step kind {step_kind!r}; expected one of {STEP_KINDS}")
+        if tail not in TAILS:
+            raise ValueError(f"tail must be one of {TAILS}, got {tail!r}")
         if clip_factor is not None and not (math.isfinite(clip_factor) and clip_factor > 0):
             raise ValueError(f"clip_factor must be a positive number, got {clip_factor!r}")
+        if (escalate is None) != (escalate_steps is None):
+            raise ValueError("adaptive RTI needs both escalate (a threshold) and escalate_steps (the longer list)")
+        if escalate is not None and not (not math.isnan(escalate) and escalate >= 0):
+            raise ValueError(f"escalate must be a non-negative number, got {escalate!r}")
         n_train = num_train_timesteps(schedule)
         self.steps = parse_steps(steps, n_train)
         self.guess_mode = guess
         self.step_kind = step_kind
+        self.tail = tail
         self.scheduler = self._scheduler(schedule, step_kind, n_train)
         self.step = step_fn(self.scheduler)
         self.discrete_dims = tuple(int(d) for d in discrete_dims)
         self.clip_factor = clip_factor
+        self.escalate = escalate
+        self.fallback = None
+        if escalate_steps is not None:
+            fb = parse_steps(escalate_steps, n_train)
+            if fb[0] <= self.steps[0]:
+                raise ValueError(f"escalate_steps must start above the warm list's K'={self.steps[0]}, got {fb}")
+            self.fallback = WarmStart(schedule, fb, "renoise", step_kind, discrete_dims, clip_factor, tail)
 
     def _scheduler(self, schedule: Schedule, kind: str, n_train: int) -> DDPMScheduler | DDIMScheduler:
         if kind == "ddpm":
@@ -119,23 +155,75 @@ class WarmStart:
 
     @property
     def nfe(self) -> int:
+        """Network evaluations of one warm prediction that does not escalate."""
         return len(self.steps)
+
+    def base(self, prev: torch.Tensor, n_executed: int | torch.Tensor) -> torch.Tensor:
+        """The clean guess: the previous chunk shifted by the executed actions, discrete dims clipped."""
+        g = shift_chunk(prev, n_executed, self.tail)
+        if self.clip_factor is not None:
+            g = clip_guess(g, self.discrete_dims, self.clip_factor)
+        return g
+
+    def noised(self, base: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """The sample at K': the clean guess itself ('raw') or drawn from q(A_K' | A_0 = guess) ('renoise')."""
+        if self.guess_mode == "renoise" and self.steps[0] > 0:
+            z = torch.randn(base.shape, generator=generator, dtype=base.dtype, device=base.device)
+            return self.scheduler.add_noise(base, z, torch.tensor([self.steps[0]], device=base.device))
+        return base
 
     def guess(self, prev: torch.Tensor, n_executed: int | torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """The sample at K' built from the previous chunk: shift, discrete clip, optional re-noise."""
-        g = shift_chunk(prev, n_executed)
-        if self.clip_factor is not None:
-            g = clip_guess(g, self.discrete_dims, self.clip_factor)
-        if self.guess_mode == "renoise" and self.steps[0] > 0:
-            z = torch.randn(g.shape, generator=generator, dtype=g.dtype, device=g.device)
-            g = self.scheduler.add_noise(g, z, torch.tensor([self.steps[0]], device=g.device))
-        return g
+        return self.noised(self.base(prev, n_executed), generator)
 
     def denoise(self, eps: EpsFn, x: torch.Tensor, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """The reverse steps over `steps` from sample `x`."""
         for t in self.scheduler.timesteps:
             x = self.step(eps(x, t, cond), t, x, generator)
         return x
+
+    def plan_change(self, x: torch.Tensor, e: torch.Tensor, t: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
+        """(B,) rms over the chunk of the one-step clean estimate from sample x at t (noise e) minus the clean guess."""
+        ab = self.scheduler.alphas_cumprod[int(t)].to(x.dtype)
+        x0 = (x - (1 - ab).sqrt() * e) / ab.sqrt()
+        return (x0 - base).pow(2).mean(dim=(1, 2)).sqrt()
+
+    @torch.no_grad()
+    def run(
+        self,
+        eps: EpsFn,
+        prev: torch.Tensor,
+        n_executed: int | torch.Tensor,
+        cond: torch.Tensor,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The next normalised chunks and the network evaluations each environment's took (B,)."""
+        base = self.base(prev, n_executed)
+        x = self.noised(base, generator)
+        B = x.shape[0]
+        if self.fallback is None:
+            return self.denoise(eps, x, cond, generator), torch.full((B,), float(self.nfe))
+        ts = self.scheduler.timesteps
+        e = eps(x, ts[0], cond)
+        up = self.plan_change(x, e, ts[0], base) > self.escalate
+        nfe = torch.where(up, 1.0 + self.fallback.nfe, float(self.nfe)).cpu()
+        x = self.step(e, ts[0], x, generator)
+        keep = torch.nonzero(~up).flatten()
+        if len(keep) and len(ts) > 1:
+            xs, cs = (x, cond) if len(keep) == B else (x[keep], cond[keep])
+            for t in ts[1:]:
+                xs = self.step(eps(xs, t, cs), t, xs, generator)
+            if len(keep) == B:
+                x = xs
+            else:
+                x = x.clone()
+                x[keep] = xs
+        if bool(up.any()):
+            idx = torch.nonzero(up).flatten()
+            fb = self.fallback
+            x = x.clone()
+            x[idx] = fb.denoise(eps, fb.noised(base[idx], generator), cond[idx], generator)
+        return x, nfe
 
     @torch.no_grad()
     def __call__(
@@ -147,4 +235,4 @@ class WarmStart:
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         """The next normalised chunk from the previous one, `n_executed` of whose actions ran since."""
-        return self.denoise(eps, self.guess(prev, n_executed, generator), cond, generator)
+        return self.run(eps, prev, n_executed, cond, generator)[0]

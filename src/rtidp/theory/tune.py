@@ -29,16 +29,17 @@ the candidate of lowest score, reported as not met):
 
 Pairs are consecutive windows whose every index advances by one (`consecutive_pairs`); edge-padded
 windows never qualify, so with diffusion_policy's padding (n_obs_steps > 1 or n_action_steps > 1) no pair
-spans two episodes. The guess is the paper's 'raw' one (rtidp.sampling.rti, guess='raw').
+spans two episodes. The guess is the paper's 'raw' one by default, or re-noised ('renoise'); either is written
+into the steps file with the list.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 import torch
@@ -88,6 +89,7 @@ class TuneResult:
     n_pairs: int
     num_train_timesteps: int
     table: list[KRow]
+    sampler: dict = field(default_factory=dict)  # the warm-start settings the table was made with (guess, tail, clip)
 
     @property
     def k(self) -> int:
@@ -179,10 +181,15 @@ def tune_k(
     n_iter: int = 10,
     n_lipschitz: int = 16,
     clip_factor: float | None = None,
+    guess: str = "raw",
+    tail: str = "repeat",
 ) -> TuneResult:
     """Fill the K' table on up to `n_pairs` random consecutive pairs of the `split` windows and choose K'.
 
     `clip_factor` snaps the guess's discrete dims as RTI-clip does (for policies trained on raw gripper values).
+    `guess` / `tail`: the warm start the table is for (rtidp.sampling.rti.WarmStart): with 'renoise' the empirical
+    error of K' denoises the guess re-noised to K' with the target run's start noise. Written into the steps file,
+    so `--rti-steps-file` runs the same warm start.
 
     Cost in network calls at batch n_pairs: 3 x K (three full denoises) + sum(K' + 1) over candidates,
     plus 2 x (max K' + 1) power iterations of `n_iter` jvp+vjp at batch n_lipschitz for L_k and m_k.
@@ -217,12 +224,23 @@ def tune_k(
 
     prev, _ = _denoise(sampler, policy, start_noise(0), cond_t, full, 3 * seed)
     # the raw guess RTI builds after one executed action (RTI-clip's snap of discrete dims if asked)
-    rti_guess = WarmStart(policy.cfg.noise, (0,), discrete_dims=policy.cfg.discrete.dims, clip_factor=clip_factor or None)
+    rti_guess = WarmStart(policy.cfg.noise, (0,), discrete_dims=policy.cfg.discrete.dims, clip_factor=clip_factor or None,
+                          tail=tail)
+    guess_mode = guess
     guess = rti_guess.guess(prev, 1)
     target, states = _denoise(sampler, policy, start_noise(1), cond_next, full, 3 * seed + 1, record=ks)
     other, _ = _denoise(sampler, policy, start_noise(2), cond_next, full, 3 * seed + 2)
     floor = _rms(other, target)
-    rti = [_denoise(sampler, policy, guess, cond_next, torch.arange(k, -1, -1), 3 * seed + 1)[0] for k in ks]
+    abar = sampler.scheduler.alphas_cumprod
+
+    def start(k: int) -> torch.Tensor:  # the sample at K' = k: the guess itself, or re-noised to k
+        if guess_mode == "raw" or k == 0:
+            return guess
+        return abar[k].sqrt() * guess + (1 - abar[k]).sqrt() * start_noise(1)
+
+    if guess_mode not in ("raw", "renoise"):
+        raise ValueError(f"guess must be 'raw' or 'renoise', got {guess_mode!r}")
+    rti = [_denoise(sampler, policy, start(k), cond_next, torch.arange(k, -1, -1), 3 * seed + 1)[0] for k in ks]
     empirical = [_rms(out, target) for out in rti]
 
     lip = estimate_lipschitz(
@@ -242,7 +260,9 @@ def tune_k(
             local_error=float(M[k]) * gap, empirical_error=empirical[j],
         ))
     chosen, met = choose_k(ks, criterion_scores(table, criterion, floor), tolerance)
-    return TuneResult(list(range(chosen, -1, -1)), float(tolerance), criterion, met, floor, len(first), n_train, table)
+    method = {"guess": guess_mode, "tail": tail, "clip_factor": clip_factor or None}
+    return TuneResult(list(range(chosen, -1, -1)), float(tolerance), criterion, met, floor, len(first), n_train, table,
+                      method)
 
 
 def format_table(result: TuneResult) -> str:
@@ -280,6 +300,7 @@ def save_steps(result: TuneResult, path: str | Path) -> None:
         "noise_floor": _finite(result.noise_floor),
         "n_pairs": result.n_pairs,
         "num_train_timesteps": result.num_train_timesteps,
+        "sampler": result.sampler,
         "table": [{k: _finite(v) for k, v in asdict(row).items()} for row in result.table],
     }
     path = Path(path)
@@ -301,3 +322,31 @@ def load_steps(path: str | Path) -> list[int]:
         return parse_steps(steps, int(n_train))
     except (TypeError, ValueError) as e:
         raise StepsFileError(f"{path}: {e}") from e
+
+
+METHOD_KEYS = ("guess", "tail", "step_kind", "clip_factor", "escalate", "escalate_steps", "ensemble", "refresh",
+               "num_inference_steps", "first_kind", "execute")
+
+
+def load_method(path: str | Path) -> dict[str, Any]:
+    """The warm-start settings a steps file carries beside its list: {"sampler": {SamplerSpec fields}} and an optional
+    "n_action_steps". A file without "sampler" predates stored methods: tune-k and search-steps then always used the
+    paper's raw guess, so it reads as {"guess": "raw"}."""
+    from rtidp.paths import read_json
+
+    path = Path(path)
+    data = read_json(path, StepsFileError, "RTI steps file")
+    if not isinstance(data, dict):
+        raise StepsFileError(f"{path}: expected a JSON object, got {type(data).__name__}")
+    method = data.get("sampler", {"guess": "raw"})
+    if not isinstance(method, dict) or (unknown := sorted(set(method) - set(METHOD_KEYS))):
+        raise StepsFileError(f"{path}: 'sampler' may hold only {list(METHOD_KEYS)}, got {method!r}")
+    method = {k: v for k, v in dict(method).items() if v is not None}
+    if "escalate_steps" in method:
+        method["escalate_steps"] = tuple(method["escalate_steps"])
+    n = data.get("n_action_steps")
+    if n is not None:
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise StepsFileError(f"{path}: 'n_action_steps' must be a positive integer, got {n!r}")
+        method["n_action_steps"] = n
+    return method

@@ -1,0 +1,1 @@
+"""Deployment: whole predictions as single compiled graphs, their ONNX export and an onnxruntime-only runner."""

@@ -1,0 +1,196 @@
+"""Compiled predictions behind the samplers' interfaces, so RTIController runs them unchanged.
+
+CompiledWarm stands in for a WarmStart (`run`), CompiledFull for a FullSampler (`sample`); each holds one
+frozen TorchScript trace of rtidp.deploy.graph's module and draws its noise from the caller's generator in
+the eager order, so chunks match the eager controller's (checked when built, see `check`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+import warnings
+from pathlib import Path
+
+import torch
+
+from rtidp.deploy.graph import FullGraph, WarmGraph, draw_noise
+from rtidp.model.policy import DiffusionPolicy
+from rtidp.model.runtime import BackendMismatch
+from rtidp.sampling.base import EpsFn
+from rtidp.sampling.full import FullSampler
+from rtidp.sampling.rti import WarmStart
+
+
+def trace(module: torch.nn.Module, example: tuple[torch.Tensor, ...]) -> torch.jit.ScriptModule:
+    """Frozen TorchScript trace of an inference module."""
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        warnings.simplefilter("ignore", DeprecationWarning)  # TorchScript is deprecated in 2.13 but works
+        return torch.jit.freeze(torch.jit.trace(module.eval(), example, check_trace=False))
+
+
+CACHE_ENV = "RTIDP_CACHE"
+
+
+def cache_dir() -> Path:
+    """Where compiled graphs are kept: $RTIDP_CACHE, else ~/.cache/rtidp/compiled."""
+    return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "rtidp" / "compiled")
+
+
+def cache_key(policy: DiffusionPolicy, what: dict) -> str:
+    """A digest of the policy's weights and buffers, its noise schedule, what is compiled and the torch version."""
+    h = hashlib.sha256()
+    for name, t in sorted(policy.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().contiguous().cpu().numpy().tobytes())
+    h.update(json.dumps({"noise": repr(policy.cfg.noise), "torch": torch.__version__, **what}, sort_keys=True,
+                        default=str).encode())
+    return h.hexdigest()[:24]
+
+
+def load_cached(path: Path | None) -> torch.jit.ScriptModule | None:
+    """A saved graph, or None when absent or unreadable (then it is traced again)."""
+    if path is None or not path.is_file():
+        return None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            return torch.jit.load(str(path))
+    except (RuntimeError, OSError):
+        return None
+
+
+def save_cached(fn: torch.jit.ScriptModule, path: Path | None) -> None:
+    """Keep a traced graph; a cache that cannot be written only costs the next start-up a trace."""
+    if path is None:
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            torch.jit.save(fn, str(tmp))
+        tmp.replace(path)
+    except OSError:
+        pass
+
+
+def _cond_example(policy: DiffusionPolicy, batch: int) -> torch.Tensor:
+    return torch.zeros(batch, policy.n_obs_steps * policy.cfg.model.obs_dim)
+
+
+class CompiledWarm:
+    """A WarmStart run as one compiled graph per prediction, traced per batch size on first use, checked against
+    the eager warm start there (max abs difference <= atol, else BackendMismatch) and kept in the compile cache."""
+
+    def __init__(self, policy: DiffusionPolicy, warm: WarmStart, atol: float = 1e-5, cache: bool = True) -> None:
+        self.warm = warm
+        self.steps = warm.steps
+        self.policy = policy
+        self.graph = WarmGraph(policy, warm)
+        self.atol = atol
+        self.cache = cache
+        self.traced: dict[int, torch.jit.ScriptModule] = {}
+        self.max_abs_diff: dict[int, float] = {}
+        self.build_s: dict[int, float] = {}
+
+    @property
+    def nfe(self) -> int:
+        return self.warm.nfe
+
+    def _example(self, batch: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
+        g = torch.Generator().manual_seed(seed)
+        shape = (batch, self.policy.horizon, self.policy.sample_dim)
+        c = self.policy.n_obs_steps * self.policy.cfg.model.obs_dim
+        return (torch.rand((batch, c), generator=g) * 2 - 1, torch.rand(shape, generator=g) * 2 - 1,
+                torch.randint(0, 3, (batch,), generator=g), torch.randn((self.graph.n_noise, *shape), generator=g))
+
+    def compiled(self, batch: int) -> torch.jit.ScriptModule:
+        """The graph for `batch` environments: from the cache, else traced now; checked against eager either way."""
+        if batch not in self.traced:
+            t0 = time.perf_counter()
+            key = cache_key(self.policy, {"graph": "warm", "steps": self.steps, "guess": self.warm.guess_mode,
+                                          "tail": self.warm.tail, "clip": self.warm.clip_factor,
+                                          "dims": self.warm.discrete_dims, "batch": batch})
+            path = cache_dir() / f"warm-{key}.pt" if self.cache else None
+            fn = load_cached(path)
+            if fn is None:
+                fn = trace(self.graph, self._example(batch))
+                save_cached(fn, path)
+            cond, prev, n, _ = self._example(batch, seed=1)
+            with torch.no_grad():  # against the eager warm start itself, fed the same draws
+                ref = self.warm.run(self.policy.eps, prev, n, cond, torch.Generator().manual_seed(7))[0]
+                noise = draw_noise(self.graph.n_noise, tuple(prev.shape), torch.Generator().manual_seed(7), prev)
+                diff = float((fn(cond, prev, n, noise) - ref).abs().max())
+            if not diff <= self.atol:
+                raise BackendMismatch(f"the compiled warm step differs from eager by max abs {diff:.3g} > {self.atol:g}")
+            self.traced[batch], self.max_abs_diff[batch] = fn, diff
+            self.build_s[batch] = time.perf_counter() - t0
+        return self.traced[batch]
+
+    @torch.no_grad()
+    def run(self, eps: EpsFn, prev: torch.Tensor, n_executed: int | torch.Tensor, cond: torch.Tensor,
+            generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """As WarmStart.run (`eps` is unused: the graph holds the network)."""
+        B = prev.shape[0]
+        n = n_executed if isinstance(n_executed, torch.Tensor) and n_executed.ndim else torch.full((B,), int(n_executed))
+        noise = draw_noise(self.graph.n_noise, tuple(prev.shape), generator, prev)
+        return self.compiled(B)(cond, prev, n.to(prev.device).long(), noise), torch.full((B,), float(self.nfe))
+
+    def __call__(self, eps: EpsFn, prev: torch.Tensor, n_executed: int | torch.Tensor, cond: torch.Tensor,
+                 generator: torch.Generator | None = None) -> torch.Tensor:
+        return self.run(eps, prev, n_executed, cond, generator)[0]
+
+
+class CompiledFull:
+    """A DDPM FullSampler run as one compiled graph per prediction."""
+
+    def __init__(self, policy: DiffusionPolicy, full: FullSampler, batch: int = 1) -> None:
+        if full.kind != "ddpm":
+            raise ValueError("compiled full denoises run DDPM only")
+        self.full = full
+        self.graph = FullGraph(policy, full.step, [int(t) for t in full.scheduler.timesteps])  # type: ignore[arg-type]
+        shape = (batch, policy.horizon, policy.sample_dim)
+        self.traced = trace(self.graph, (_cond_example(policy, batch), torch.zeros((self.graph.n_noise, *shape))))
+
+    @property
+    def nfe(self) -> int:
+        return self.full.nfe
+
+    @torch.no_grad()
+    def sample(self, eps: EpsFn, global_cond: torch.Tensor, shape: tuple[int, int, int],
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        """As FullSampler.sample (`eps` is unused)."""
+        return self.traced(global_cond, draw_noise(self.graph.n_noise, shape, generator, global_cond))
+
+
+CONTROLLER_BACKENDS = ("graph", "jit", "jit-opt", "onnx", "eager")
+"""graph: the network traced (TorchScript) for full denoises and each warm prediction one compiled graph (falls back
+to the traced network's Python loop for warm starts a graph does not cover: adaptive, DDIM steps); jit / jit-opt /
+onnx: the network alone compiled, the sampling loop in Python; eager: plain PyTorch."""
+DEFAULT_BACKEND = "graph"
+
+
+def fast_samplers(policy: DiffusionPolicy, spec, backend: str = DEFAULT_BACKEND):  # type: ignore[no-untyped-def]
+    """(eps, first sampler, warm start or None) for `spec` on `backend` (see CONTROLLER_BACKENDS)."""
+    from rtidp.model.runtime import make_eps
+    from rtidp.sampling.factory import make_first, make_warm
+
+    if backend not in CONTROLLER_BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; expected one of: {', '.join(CONTROLLER_BACKENDS)}")
+    warm = make_warm(spec, policy.cfg.noise, policy.cfg.discrete.dims)
+    first = make_first(spec, policy.cfg.noise)
+    w = next(policy.model.parameters())
+    if backend == "eager" or policy.inpaint or w.device.type != "cpu" or w.dtype != torch.float32:
+        # inpainting: the network alone is not the whole eps; the traces are made and checked on CPU in float32
+        return policy.eps, first, warm
+    eps = make_eps(policy, "jit" if backend == "graph" else backend)
+    if backend == "graph" and warm is not None and warm.fallback is None and warm.step_kind == "ddpm":
+        try:
+            return eps, first, CompiledWarm(policy, warm)
+        except ValueError:  # a scheduler configuration the graph does not cover
+            pass
+    return eps, first, warm

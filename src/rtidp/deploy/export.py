@@ -1,0 +1,100 @@
+"""`rtidp export`: a policy's first prediction and its RTI warm step as ONNX graphs, with a runner that needs
+only onnxruntime and numpy.
+
+The folder holds first.onnx (observation window, noise -> chunk, actions: the full DDPM denoise), warm.onnx
+(observation window, previous normalised chunk, executed counts, noise -> chunk, actions), policy.json (shapes,
+steps, noise counts, the source) and runner.py (rtidp.deploy.onnx_runner, copied). Noise is an input, drawn by
+the runner, so the graphs are deterministic and reproduce rtidp's chunks when fed rtidp's draws.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from rtidp.deploy.graph import FullGraph, WarmGraph
+from rtidp.model.policy import DiffusionPolicy
+from rtidp.sampling.factory import SamplerSpec, make_first, make_warm
+
+FORMAT = "rtidp-onnx/1"
+RUNNER = Path(__file__).with_name("onnx_runner.py")
+
+
+class _WarmExport(nn.Module):
+    def __init__(self, policy: DiffusionPolicy, core: WarmGraph) -> None:
+        super().__init__()
+        self.policy, self.core = policy, core
+
+    def forward(self, obs: torch.Tensor, prev: torch.Tensor, n_executed: torch.Tensor, noise: torch.Tensor):  # type: ignore[no-untyped-def]
+        chunk = self.core(self.policy.global_cond(obs), prev, n_executed, noise)
+        return chunk, self.policy.from_model_space(chunk)
+
+
+class _FirstExport(nn.Module):
+    def __init__(self, policy: DiffusionPolicy, core: FullGraph) -> None:
+        super().__init__()
+        self.policy, self.core = policy, core
+
+    def forward(self, obs: torch.Tensor, noise: torch.Tensor):  # type: ignore[no-untyped-def]
+        chunk = self.core(self.policy.global_cond(obs), noise)
+        return chunk, self.policy.from_model_space(chunk)
+
+
+def _onnx(module: nn.Module, example: tuple[torch.Tensor, ...], names: list[str], path: Path, batch_axes: dict) -> None:
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(module.eval(), example, str(path), dynamo=False, opset_version=17, input_names=names,
+                          output_names=["chunk", "actions"], dynamic_axes=batch_axes)
+
+
+def export_policy(policy: DiffusionPolicy, out: str | Path, spec: SamplerSpec | None = None,
+                  source: str | Path | None = None) -> dict[str, Any]:
+    """Write the export folder for `policy` with warm start `spec` (None: RTI_DEFAULT); returns policy.json's dict."""
+    from rtidp.sampling.factory import RTI_DEFAULT
+
+    spec = spec or RTI_DEFAULT
+    if spec.kind != "rti":
+        raise ValueError("export writes an RTI policy: give an rti sampler spec")
+    if spec.ensemble is not None or spec.refresh is not None or spec.escalate is not None:
+        raise ValueError("export covers the warm start itself; ensemble, refresh and escalate are not exported")
+    if policy.inpaint:
+        raise ValueError("export needs a global-cond policy (obs-inpainting policies are not exported)")
+    policy = policy.eval()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    warm = make_warm(spec, policy.cfg.noise, policy.cfg.discrete.dims)
+    first = make_first(spec, policy.cfg.noise)
+    if first.kind != "ddpm":
+        raise ValueError("export's first prediction is a DDPM denoise (first_kind ddpm)")
+    wg = WarmGraph(policy, warm)  # type: ignore[arg-type]
+    fg = FullGraph(policy, first.step, [int(t) for t in first.scheduler.timesteps])  # type: ignore[arg-type]
+    To, O, T, A = policy.n_obs_steps, policy.cfg.model.obs_dim, policy.horizon, policy.sample_dim
+    obs = torch.zeros(1, To, O)
+    t0 = time.perf_counter()
+    _onnx(_WarmExport(policy, wg), (obs, torch.zeros(1, T, A), torch.ones(1, dtype=torch.long), torch.zeros(wg.n_noise, 1, T, A)),
+          ["obs", "prev", "n_executed", "noise"], out / "warm.onnx",
+          {"obs": {0: "batch"}, "prev": {0: "batch"}, "n_executed": {0: "batch"}, "noise": {1: "batch"},
+           "chunk": {0: "batch"}, "actions": {0: "batch"}})
+    _onnx(_FirstExport(policy, fg), (obs, torch.zeros(fg.n_noise, 1, T, A)), ["obs", "noise"], out / "first.onnx",
+          {"obs": {0: "batch"}, "noise": {1: "batch"}, "chunk": {0: "batch"}, "actions": {0: "batch"}})
+    shutil.copyfile(RUNNER, out / "runner.py")
+    meta = {
+        "format": FORMAT, "task": policy.cfg.task, "n_obs_steps": To, "obs_dim": O, "horizon": T, "sample_dim": A,
+        "action_dim": policy.cfg.model.action_dim, "action_start": policy.action_start,
+        "warm": {"steps": warm.steps, "guess": spec.guess, "tail": spec.tail, "clip_factor": spec.clip_factor,  # type: ignore[union-attr]
+                 "n_noise": wg.n_noise},
+        "first": {"sampler": first.name, "n_noise": fg.n_noise},
+        "source": str(source) if source else None,
+        "source_sha256": hashlib.sha256(Path(source).read_bytes()).hexdigest() if source and Path(source).is_file() else None,
+        "export_s": round(time.perf_counter() - t0, 1),
+    }
+    (out / "policy.json").write_text(json.dumps(meta, indent=2) + "\n")
+    return meta
