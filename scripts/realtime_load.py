@@ -16,6 +16,7 @@ import json
 import multiprocessing as mp
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 
@@ -112,7 +113,7 @@ def main() -> None:
     lines = [f"Push-T, `{args.checkpoint}`, {args.episodes} episodes per row (seeds {args.seed_start}..), groups of "
              f"{args.group} environments, {args.rate:g} Hz wall clock, backend {args.backend}, {args.threads} torch threads, "
              f"{meta['machine']}. Loads: none; hog = {os.cpu_count()} busy-loop processes; sleep = +{args.sleep_ms:g} ms per "
-             f"prediction. Command: `python scripts/realtime_load.py --out {args.out}`", "",
+             f"prediction. Command: `python scripts/realtime_load.py {' '.join(sys.argv[1:])}`", "",
              "| sampler | load | score | success | deadline misses | stale ticks | pred ms median | p90 | p99 | max |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:

@@ -2,15 +2,7 @@
 # Issue 16's Push-T study: every warm-start variant as one `rtidp eval` per seed range (50 episodes, batch 25,
 # 2 workers; a rerun gives the same per-episode scores). Variants were chosen on seeds 200000 and 300000 and the
 # two finalists (plus DP and the plain warm starts) confirmed on 600000 and 700000, used by nothing else.
-# Output: results/rti_study/runs/<name>_<seed>.json; `if [ "$what" = robomimic ] || [ "$what" = all ]; then  # the default on Can and Lift (RTI-clip: raw-gripper policies)
-  DEF="--sampler rti --clip-factor 10 --guess renoise --rti-steps 30,15,7,3,0 --n-action-steps 8"
-  runon can checkpoints/can.safetensors rn30s8 "$DEF" 200000 100000 400000
-  runon can checkpoints/can.safetensors rn30x8 "--sampler rti --clip-factor 10 --guess renoise --rti-steps 30,20,10,5,0 --n-action-steps 8" 200000
-  runon can checkpoints/can.safetensors raw15x8 "--sampler rti --clip-factor 10 --guess raw --rti-steps 15,14,13,12,11,10,9,8,7,6,5,4,3,2,1,0 --n-action-steps 8" 200000
-  runon can checkpoints/can.safetensors dp "--sampler ddpm" 100000 400000
-  runon lift checkpoints/lift.safetensors rn30s8 "$DEF" 100000 200000
-fi
-python scripts/rti_study_table.py` writes the table.
+# Output: results/rti_study/runs/<name>_<seed>.json; `python scripts/rti_study_table.py` writes the table.
 #   bash scripts/rti_study.sh [search|confirm|robomimic|all]   (search ~25 min, confirm ~9, robomimic ~20 on 2 cores)
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -116,6 +116,7 @@ def test_export_and_onnxruntime_only_runner_reproduce_rtidp(tmp_path):
     spec = SamplerSpec("rti", rti_steps=(3, 1, 0), guess="renoise")
     meta = export_policy(policy, tmp_path / "exp", spec)
     assert meta["warm"]["n_noise"] == 3 and meta["first"]["n_noise"] == 10  # renoise + t=3, t=1; start + 9 steps
+    assert meta["n_action_steps"] == 1  # the paper's step list: one action per prediction
     B, T, A = 2, policy.horizon, policy.sample_dim
     window = torch.rand(B, 2, 20, generator=torch.Generator().manual_seed(0)) * 512
     window2 = torch.cat([window[:, 1:], torch.rand(B, 1, 20, generator=torch.Generator().manual_seed(1)) * 512], 1)

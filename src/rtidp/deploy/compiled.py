@@ -1,8 +1,9 @@
 """Compiled predictions behind the samplers' interfaces, so RTIController runs them unchanged.
 
-CompiledWarm stands in for a WarmStart (`run`), CompiledFull for a FullSampler (`sample`); each holds one
-frozen TorchScript trace of rtidp.deploy.graph's module and draws its noise from the caller's generator in
-the eager order, so chunks match the eager controller's (checked when built, see `check`).
+CompiledWarm stands in for a WarmStart (`run`): it holds a frozen TorchScript trace of rtidp.deploy.graph's
+WarmGraph per batch size and draws the noise from the caller's generator in the eager order, so chunks match the
+eager controller's (checked when each trace is made or loaded). Full denoises run the traced network in a loop:
+a whole 100-step graph takes over a minute to trace and saves little once per episode.
 """
 
 from __future__ import annotations
@@ -16,11 +17,10 @@ from pathlib import Path
 
 import torch
 
-from rtidp.deploy.graph import FullGraph, WarmGraph, draw_noise
+from rtidp.deploy.graph import WarmGraph, draw_noise
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.model.runtime import BackendMismatch
 from rtidp.sampling.base import EpsFn
-from rtidp.sampling.full import FullSampler
 from rtidp.sampling.rti import WarmStart
 
 
@@ -76,10 +76,6 @@ def save_cached(fn: torch.jit.ScriptModule, path: Path | None) -> None:
         tmp.replace(path)
     except OSError:
         pass
-
-
-def _cond_example(policy: DiffusionPolicy, batch: int) -> torch.Tensor:
-    return torch.zeros(batch, policy.n_obs_steps * policy.cfg.model.obs_dim)
 
 
 class CompiledWarm:
@@ -143,28 +139,6 @@ class CompiledWarm:
     def __call__(self, eps: EpsFn, prev: torch.Tensor, n_executed: int | torch.Tensor, cond: torch.Tensor,
                  generator: torch.Generator | None = None) -> torch.Tensor:
         return self.run(eps, prev, n_executed, cond, generator)[0]
-
-
-class CompiledFull:
-    """A DDPM FullSampler run as one compiled graph per prediction."""
-
-    def __init__(self, policy: DiffusionPolicy, full: FullSampler, batch: int = 1) -> None:
-        if full.kind != "ddpm":
-            raise ValueError("compiled full denoises run DDPM only")
-        self.full = full
-        self.graph = FullGraph(policy, full.step, [int(t) for t in full.scheduler.timesteps])  # type: ignore[arg-type]
-        shape = (batch, policy.horizon, policy.sample_dim)
-        self.traced = trace(self.graph, (_cond_example(policy, batch), torch.zeros((self.graph.n_noise, *shape))))
-
-    @property
-    def nfe(self) -> int:
-        return self.full.nfe
-
-    @torch.no_grad()
-    def sample(self, eps: EpsFn, global_cond: torch.Tensor, shape: tuple[int, int, int],
-               generator: torch.Generator | None = None) -> torch.Tensor:
-        """As FullSampler.sample (`eps` is unused)."""
-        return self.traced(global_cond, draw_noise(self.graph.n_noise, shape, generator, global_cond))
 
 
 CONTROLLER_BACKENDS = ("graph", "jit", "jit-opt", "onnx", "eager")

@@ -89,6 +89,7 @@ def export_policy(policy: DiffusionPolicy, out: str | Path, spec: SamplerSpec | 
     meta = {
         "format": FORMAT, "task": policy.cfg.task, "n_obs_steps": To, "obs_dim": O, "horizon": T, "sample_dim": A,
         "action_dim": policy.cfg.model.action_dim, "action_start": policy.action_start,
+        "n_action_steps": spec.default_n_action_steps(policy.cfg.data.n_action_steps),
         "warm": {"steps": warm.steps, "guess": spec.guess, "tail": spec.tail, "clip_factor": spec.clip_factor,  # type: ignore[union-attr]
                  "n_noise": wg.n_noise},
         "first": {"sampler": first.name, "n_noise": fg.n_noise},

@@ -5,8 +5,9 @@
     policy.reset()                            # a new episode for every environment
     action = policy.act(obs)                  # newest observation (O,) or (B, O) -> one action (A,) or (B, A)
 
-The first call after reset() runs first.onnx (the full denoise); every later call runs warm.onnx on the previous
-normalised chunk shifted by the one action executed since. Noise is drawn here (numpy) and fed to the graphs.
+The first call after reset() runs first.onnx (the full denoise); then, each time the chunk's `n_action_steps`
+actions (policy.json: 1 for a closed loop, the policy's chunk for rtidp's default) have been handed out, warm.onnx
+predicts the next chunk from the previous normalised one shifted by those actions. Noise is drawn here (numpy) and fed to the graphs.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import onnxruntime as ort
 
 
 class OnnxRTIPolicy:
-    """One action per call, fully closed loop, for a batch of environments."""
+    """One action per call for a batch of environments; a new prediction every `n_action_steps` calls."""
 
     def __init__(self, folder: str | Path, threads: int = 1, seed: int | None = 0) -> None:
         folder = Path(folder)
@@ -39,6 +40,8 @@ class OnnxRTIPolicy:
     def reset(self) -> None:
         self.window: np.ndarray | None = None  # (B, To, O) newest observations
         self.prev: np.ndarray | None = None  # (B, T, A) last normalised chunk
+        self.actions: np.ndarray | None = None  # (B, T, action_dim) its executable actions
+        self.executed = 0  # of its actions handed out since it was predicted
 
     def _noise(self, n: int, batch: int) -> np.ndarray:
         m = self.meta
@@ -75,9 +78,11 @@ class OnnxRTIPolicy:
         else:
             self.window = np.concatenate([self.window[:, 1:], o[:, None]], axis=1)
         if self.prev is None:
-            chunk, actions = self.first(self.window)
-        else:
-            chunk, actions = self.warm(self.window, self.prev, np.ones(len(o), dtype=np.int64))
-        self.prev = chunk
-        action = actions[:, self.meta["action_start"]]
+            self.prev, self.actions = self.first(self.window)
+            self.executed = 0
+        elif self.executed >= self.meta.get("n_action_steps", 1):
+            self.prev, self.actions = self.warm(self.window, self.prev, np.full(len(o), self.executed, dtype=np.int64))
+            self.executed = 0
+        action = self.actions[:, self.meta["action_start"] + self.executed]  # type: ignore[index]
+        self.executed += 1
         return action[0] if single else action

@@ -135,7 +135,10 @@ class WarmStart:
         self.escalate = escalate
         self.fallback = None
         if escalate_steps is not None:
-            fb = parse_steps(escalate_steps, n_train)
+            try:
+                fb = parse_steps(escalate_steps, n_train)
+            except ValueError as e:
+                raise ValueError(f"escalate_steps (the adaptive fallback list): {e}") from None
             if fb[0] <= self.steps[0]:
                 raise ValueError(f"escalate_steps must start above the warm list's K'={self.steps[0]}, got {fb}")
             self.fallback = WarmStart(schedule, fb, "renoise", step_kind, discrete_dims, clip_factor, tail)
