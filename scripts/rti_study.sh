@@ -27,10 +27,15 @@ runon() {  # runon TASK CHECKPOINT NAME "ARGS" SEED...   (file names: <name>_<se
 R="--sampler rti --guess renoise"
 D10="--first-kind ddim --num-inference-steps 10"
 what=${1:-all}
+finalists() {  # finalists SEED...: DP and the warm starts taken on to the confirmation seeds
+  run dp "--sampler ddpm" "$@"
+  run rn210 "$R --rti-steps 2,1,0 --execute one" "$@"
+  run rn210ref16d10 "$R --rti-steps 2,1,0 --refresh 16 $D10 --execute one" "$@"
+  run rn30s8 "$R --rti-steps 30,15,7,3,0 --n-action-steps 8" "$@"
+}
 if [ "$what" = search ] || [ "$what" = all ]; then
   S="200000 300000"
-  run dp "--sampler ddpm" $S
-  run rn210 "$R --rti-steps 2,1,0 --execute one" $S
+  finalists $S
   run rn43210 "$R --rti-steps 4,3,2,1,0 --execute one" $S
   run rn420 "$R --rti-steps 4,2,0 --execute one" $S
   run rn840 "$R --rti-steps 8,4,0 --execute one" $S
@@ -41,7 +46,6 @@ if [ "$what" = search ] || [ "$what" = all ]; then
   run rn210ref8 "$R --rti-steps 2,1,0 --refresh 8 --execute one" $S
   run rn210ref8d10 "$R --rti-steps 2,1,0 --refresh 8 $D10 --execute one" $S
   run rn210ref12d10 "$R --rti-steps 2,1,0 --refresh 12 $D10 --execute one" $S
-  run rn210ref16d10 "$R --rti-steps 2,1,0 --refresh 16 $D10 --execute one" $S
   run rn210ref32d10 "$R --rti-steps 2,1,0 --refresh 32 $D10 --execute one" $S
   run rn210ref16d5 "$R --rti-steps 2,1,0 --refresh 16 --first-kind ddim --num-inference-steps 5 --execute one" $S
   run rn210ref16d20 "$R --rti-steps 2,1,0 --refresh 16 --first-kind ddim --num-inference-steps 20 --execute one" $S
@@ -55,17 +59,13 @@ if [ "$what" = search ] || [ "$what" = all ]; then
   run rn20x8 "$R --rti-steps 20,10,5,2,0 --n-action-steps 8" $S
   run rn30x6 "$R --rti-steps 30,20,10,5,0 --n-action-steps 6" $S
   run rn30x8 "$R --rti-steps 30,20,10,5,0 --n-action-steps 8" $S
-  run rn30s8 "$R --rti-steps 30,15,7,3,0 --n-action-steps 8" $S
   run rn40x8 "$R --rti-steps 40,30,20,10,0 --n-action-steps 8" $S
   run rn50x8 "$R --rti-steps 50,30,15,5,0 --n-action-steps 8" $S
   run ddim10x8 "--sampler ddim --num-inference-steps 10 --n-action-steps 8" $S
 fi
 if [ "$what" = confirm ] || [ "$what" = all ]; then
   C="600000 700000"
-  run dp "--sampler ddpm" $C
-  run rn30s8 "$R --rti-steps 30,15,7,3,0 --n-action-steps 8" $C
-  run rn210ref16d10 "$R --rti-steps 2,1,0 --refresh 16 $D10 --execute one" $C
-  run rn210 "$R --rti-steps 2,1,0 --execute one" $C
+  finalists $C
   run raw210 "--sampler rti --guess raw --rti-steps 2,1,0 --execute one" $C
 fi
 if [ "$what" = robomimic ] || [ "$what" = all ]; then  # the default on Can and Lift (RTI-clip: raw-gripper policies)

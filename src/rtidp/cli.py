@@ -150,6 +150,8 @@ def sampler_spec(args: argparse.Namespace) -> "SamplerSpec":
     `--sampler rti` alone runs RTI_DEFAULT. A step list (--rti-steps, or a --rti-steps-file and the method it stores)
     names a warm start of its own: the paper's (raw guess, one action per prediction) unless other options say
     otherwise, so `--rti-steps 2,1,0` is the paper's RTI. Options given on the command line always win."""
+    from dataclasses import replace
+
     from rtidp.sampling.factory import RTI_DEFAULT, SamplerSpec
 
     given = [flag for name, flag in RTI_ONLY.items() if getattr(args, name) is not None]
@@ -157,27 +159,18 @@ def sampler_spec(args: argparse.Namespace) -> "SamplerSpec":
         raise ValueError(f"{', '.join(given)} only apply to --sampler rti (got --sampler {args.sampler})")
     if args.sampler != "rti":
         return SamplerSpec(kind=args.sampler, num_inference_steps=args.num_inference_steps)
-    method: dict = {}
-    base = RTI_DEFAULT
-    steps = RTI_DEFAULT.rti_steps
+    base, args.file_n_action_steps = RTI_DEFAULT, None
     if args.rti_steps is not None:
-        base, steps = SamplerSpec("rti"), args.rti_steps
+        base = SamplerSpec("rti", rti_steps=args.rti_steps)
     if args.rti_steps_file:
         if args.rti_steps:
             raise ValueError("give --rti-steps or --rti-steps-file, not both")
-        from rtidp.theory.tune import load_method, load_steps
+        from rtidp.theory.tune import load_spec
 
-        base, steps = SamplerSpec("rti"), tuple(load_steps(args.rti_steps_file))
-        method = load_method(args.rti_steps_file)
-    args.file_n_action_steps = method.pop("n_action_steps", None)
-
-    def pick(name: str) -> object:
-        v = getattr(args, name, None)
-        return v if v is not None else method.get(name, getattr(base, name))
-
-    return SamplerSpec(kind="rti", rti_steps=steps, **{f: pick(f) for f in (
-        "num_inference_steps", "guess", "step_kind", "first_kind", "clip_factor", "tail", "escalate", "escalate_steps",
-        "ensemble", "refresh", "execute")})
+        base, args.file_n_action_steps = load_spec(args.rti_steps_file)
+    fields = ("num_inference_steps", "guess", "step_kind", "first_kind", "clip_factor", "tail", "escalate",
+              "escalate_steps", "ensemble", "refresh", "execute")
+    return replace(base, **{f: getattr(args, f) for f in fields if getattr(args, f, None) is not None})
 
 
 def add_sampler_args(p: argparse.ArgumentParser) -> None:
@@ -303,7 +296,6 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
     from rtidp.evaluate.compare import check_rows, compare, default_rows, format_markdown, load_rows, write_outputs
     from rtidp.interop import load_policy_any
-    from rtidp.theory.tune import load_steps
 
     ckpt = checkpoint_arg(args)
     if not ckpt.exists():
@@ -316,12 +308,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
         auto = None
         steps_file = Path(args.rti_steps_file)
         if steps_file.is_file():
-            from rtidp.sampling.factory import SamplerSpec
-            from rtidp.theory.tune import load_method
+            from rtidp.theory.tune import load_spec
 
-            method = load_method(steps_file)
-            method.pop("n_action_steps", None)
-            auto = SamplerSpec("rti", rti_steps=tuple(load_steps(steps_file)), **method)
+            auto = load_spec(steps_file)[0]
         else:
             print(f"note: {steps_file} not found; run `rtidp tune-k` to add the automatic-K' row", file=sys.stderr)
         rows = default_rows(auto, policy_cfg)
@@ -413,7 +402,7 @@ def cmd_search_steps(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     import torch
 
-    from rtidp.deploy.compiled import CONTROLLER_BACKENDS
+    from rtidp.deploy import CONTROLLER_BACKENDS
     from rtidp.evaluate.bench import PAPER_LOOP, bench, format_bench, interleaved, resized_policy, startup
     from rtidp.evaluate.compare import observation_sample
     from rtidp.interop import load_policy_any
@@ -456,7 +445,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
                        warmup=args.warmup)
     fwd = {r["backend"]: r["forward_ms_median"] for r in rows if r["batch"] == 1}
     for r in side:
-        f = fwd.get({"graph": "graph", PAPER_LOOP: PAPER_LOOP}.get(r["backend"], r["backend"]))
+        f = fwd.get(r["backend"])
         r["overhead"] = r["pred_ms_median"] / (r["nfe"] * f) if f else None
     print(f"\nSide by side, batch 1, {args.rounds} alternating rounds (speed-up against the paper's loop; overhead: "
           "prediction / (NFE x forward of the same backend, from the table above)):")
@@ -498,6 +487,8 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from rtidp.deploy import CONTROLLER_BACKENDS, DEFAULT_BACKEND
+
     p = argparse.ArgumentParser(prog="rtidp", description="Real-Time Iteration for Diffusion Policy")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -525,7 +516,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--video", help="write GIFs of the first --video-episodes episodes into this folder")
     e.add_argument("--video-episodes", type=int, default=2)
     e.add_argument("--threads", type=int, help="torch threads per worker (default: cores / workers)")
-    e.add_argument("--backend", default="graph", choices=["graph", "jit", "jit-opt", "onnx", "eager"],
+    e.add_argument("--backend", default=DEFAULT_BACKEND, choices=CONTROLLER_BACKENDS,
                    help="how the network and warm steps run (default graph: traced network and one compiled graph per "
                         "warm step, checked against eager when built; eager: plain PyTorch)")
     e.set_defaults(func=cmd_eval)
@@ -579,7 +570,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", default="results/pusht_compare")
     c.add_argument("--skip", action="append", default=[], metavar="ROW",
                    help="leave out a row by its name, e.g. 'DDPM-100, 1 action' (the slowest: 300 x 100 NFE per episode)")
-    c.add_argument("--backend", default="graph", choices=["graph", "jit", "jit-opt", "onnx", "eager"],
+    c.add_argument("--backend", default=DEFAULT_BACKEND, choices=CONTROLLER_BACKENDS,
                    help="how the network and warm steps run, for the rollouts and the latency columns (default graph)")
     c.set_defaults(func=cmd_compare)
 
@@ -615,7 +606,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_checkpoint_args(b)
     b.add_argument("--batch", type=parse_int_list, default=(1, 10), help="batch sizes, e.g. 1,10")
     b.add_argument("--rounds", type=int, default=10, help="alternating rounds of the side-by-side timing")
-    b.add_argument("--backend", type=lambda s: s.split(","), default=["graph", "eager", "paper-loop"],
+    b.add_argument("--backend", type=lambda s: s.split(","), default=[DEFAULT_BACKEND, "eager", "paper-loop"],
                    help="comma-separated: graph (default: traced network + one compiled graph per warm step), jit, jit-opt, "
                         "onnx, eager (each checked against eager), paper-loop (RTI as the paper's code runs it)")
     b.add_argument("--calls", type=int, default=200, help="timed calls per measurement")

@@ -145,11 +145,12 @@ class RTIController:
         """A controller for an rtidp policy (however it was loaded). spec None: rtidp.sampling.factory.RTI_DEFAULT.
 
         n_action_steps None: 1 for RTI, the policy's own (e.g. 8) for ddpm/ddim. backend: how the network and the
-        warm step run (rtidp.deploy.compiled.CONTROLLER_BACKENDS; None: DEFAULT_BACKEND, the compiled graph,
+        warm step run (rtidp.deploy.CONTROLLER_BACKENDS; None: DEFAULT_BACKEND, the compiled graph,
         checked against eager when built; "eager" for plain PyTorch). eps: a stand-in for the policy's network
         (then the sampling loop runs in Python; backend must be None or "eager").
         """
-        from rtidp.deploy.compiled import DEFAULT_BACKEND, fast_samplers
+        from rtidp.deploy import DEFAULT_BACKEND
+        from rtidp.deploy.compiled import fast_samplers
         from rtidp.sampling.factory import RTI_DEFAULT, make_first, make_warm
 
         spec = spec or RTI_DEFAULT
@@ -333,7 +334,7 @@ class RTIController:
                 self.has_prev[idx] = True  # type: ignore[index]
         acts = chunk[:, self.action_start : self.action_start + self.n_action_steps]
         if self.ensemble is not None:
-            acts = self._ensembled(chunk, idx, everyone)
+            acts = self._ensembled(chunk, idx)
         if everyone:
             self.queue = acts
             self.queue_pos = torch.zeros_like(self.queue_pos)  # type: ignore[arg-type]
@@ -345,14 +346,13 @@ class RTIController:
         self.last_chunk = chunk
         self.last_predicted = need
 
-    def _ensembled(self, chunk: torch.Tensor, idx: torch.Tensor, everyone: bool) -> torch.Tensor:
-        """Record the new chunks of envs `idx` and return their ensembled action for this step (n, 1, A)."""
+    def _ensembled(self, chunk: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """Record the new chunks of envs `rows` and return their ensembled action for this step (n, 1, A)."""
         plan = chunk[:, self.action_start :]  # (n, L, A): this step's action first
         B, (L, A) = self.queue_pos.shape[0], plan.shape[1:]  # type: ignore[union-attr]
         if self.plans is None or self.plans.shape != (B, L, L, A) or self.plans.dtype != plan.dtype:
             self.plans = torch.zeros((B, L, L, A), dtype=plan.dtype, device=plan.device)
             self.n_plans = torch.zeros(B, dtype=torch.long, device=plan.device)
-        rows = idx if not everyone else torch.arange(B, device=plan.device)
         self.plans[rows] = torch.cat([plan[:, None], self.plans[rows, :-1]], dim=1)
         self.n_plans[rows] = (self.n_plans[rows] + 1).clamp(max=L)  # type: ignore[index]
         age = torch.arange(L, device=plan.device)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -65,8 +65,7 @@ class RealTimeExecutor:
             time.sleep(self.extra)
         return chunk.numpy(), time.perf_counter() - t0
 
-    def run(self, envs: list[Any], seeds: list[int], max_steps: int,
-            on_tick: Callable[[int], None] | None = None) -> RealTimeLog:
+    def run(self, envs: list[Any], seeds: list[int], max_steps: int) -> RealTimeLog:
         """Roll out one episode per env (lockstep ticks); returns the group's log."""
         n, log = len(envs), RealTimeLog()
         obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, seeds)]).astype(np.float32)
@@ -111,8 +110,6 @@ class RealTimeExecutor:
                 pending_tick = k + 1
                 # due back for tick k + 1, whose action it supplies
                 pending = self.pool.submit(self._predict, window, torch.full((n,), pending_tick - plan_tick))
-            if on_tick is not None:
-                on_tick(k)
             slack = t_next - time.perf_counter()
             if slack > 0:
                 time.sleep(slack)

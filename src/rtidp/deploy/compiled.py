@@ -17,19 +17,12 @@ from pathlib import Path
 
 import torch
 
+from rtidp.deploy import CONTROLLER_BACKENDS, DEFAULT_BACKEND
 from rtidp.deploy.graph import WarmGraph, draw_noise
 from rtidp.model.policy import DiffusionPolicy
-from rtidp.model.runtime import BackendMismatch
+from rtidp.model.runtime import BackendMismatch, frozen_trace
 from rtidp.sampling.base import EpsFn
 from rtidp.sampling.rti import WarmStart
-
-
-def trace(module: torch.nn.Module, example: tuple[torch.Tensor, ...]) -> torch.jit.ScriptModule:
-    """Frozen TorchScript trace of an inference module."""
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore", torch.jit.TracerWarning)
-        warnings.simplefilter("ignore", DeprecationWarning)  # TorchScript is deprecated in 2.13 but works
-        return torch.jit.freeze(torch.jit.trace(module.eval(), example, check_trace=False))
 
 
 CACHE_ENV = "RTIDP_CACHE"
@@ -40,15 +33,20 @@ def cache_dir() -> Path:
     return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "rtidp" / "compiled")
 
 
-def cache_key(policy: DiffusionPolicy, what: dict) -> str:
-    """A digest of the policy's weights and buffers, its noise schedule, what is compiled and the torch version."""
+def weights_digest(policy: DiffusionPolicy) -> str:
+    """A digest of the policy's weights and buffers (names and bytes)."""
     h = hashlib.sha256()
     for name, t in sorted(policy.state_dict().items()):
         h.update(name.encode())
         h.update(t.detach().contiguous().cpu().numpy().tobytes())
-    h.update(json.dumps({"noise": repr(policy.cfg.noise), "torch": torch.__version__, **what}, sort_keys=True,
-                        default=str).encode())
-    return h.hexdigest()[:24]
+    return h.hexdigest()
+
+
+def cache_key(weights: str, policy: DiffusionPolicy, what: dict) -> str:
+    """A digest of the weights' digest, the noise schedule, what is compiled and the torch version."""
+    text = json.dumps({"weights": weights, "noise": repr(policy.cfg.noise), "torch": torch.__version__, **what},
+                      sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
 
 
 def load_cached(path: Path | None) -> torch.jit.ScriptModule | None:
@@ -84,7 +82,6 @@ class CompiledWarm:
 
     def __init__(self, policy: DiffusionPolicy, warm: WarmStart, atol: float = 1e-5, cache: bool = True) -> None:
         self.warm = warm
-        self.steps = warm.steps
         self.policy = policy
         self.graph = WarmGraph(policy, warm)
         self.atol = atol
@@ -92,6 +89,7 @@ class CompiledWarm:
         self.traced: dict[int, torch.jit.ScriptModule] = {}
         self.max_abs_diff: dict[int, float] = {}
         self.build_s: dict[int, float] = {}
+        self._weights: str | None = None  # weights_digest, taken once for every batch size
 
     @property
     def nfe(self) -> int:
@@ -108,13 +106,15 @@ class CompiledWarm:
         """The graph for `batch` environments: from the cache, else traced now; checked against eager either way."""
         if batch not in self.traced:
             t0 = time.perf_counter()
-            key = cache_key(self.policy, {"graph": "warm", "steps": self.steps, "guess": self.warm.guess_mode,
-                                          "tail": self.warm.tail, "clip": self.warm.clip_factor,
-                                          "dims": self.warm.discrete_dims, "batch": batch})
+            self._weights = self._weights or weights_digest(self.policy)
+            w = self.warm
+            key = cache_key(self._weights, self.policy, {"graph": "warm", "steps": w.steps, "guess": w.guess_mode,
+                                                         "tail": w.tail, "clip": w.clip_factor, "dims": w.discrete_dims,
+                                                         "batch": batch})
             path = cache_dir() / f"warm-{key}.pt" if self.cache else None
             fn = load_cached(path)
             if fn is None:
-                fn = trace(self.graph, self._example(batch))
+                fn = frozen_trace(self.graph, self._example(batch))
                 save_cached(fn, path)
             cond, prev, n, _ = self._example(batch, seed=1)
             with torch.no_grad():  # against the eager warm start itself, fed the same draws
@@ -139,13 +139,6 @@ class CompiledWarm:
     def __call__(self, eps: EpsFn, prev: torch.Tensor, n_executed: int | torch.Tensor, cond: torch.Tensor,
                  generator: torch.Generator | None = None) -> torch.Tensor:
         return self.run(eps, prev, n_executed, cond, generator)[0]
-
-
-CONTROLLER_BACKENDS = ("graph", "jit", "jit-opt", "onnx", "eager")
-"""graph: the network traced (TorchScript) for full denoises and each warm prediction one compiled graph (falls back
-to the traced network's Python loop for warm starts a graph does not cover: adaptive, DDIM steps); jit / jit-opt /
-onnx: the network alone compiled, the sampling loop in Python; eager: plain PyTorch."""
-DEFAULT_BACKEND = "graph"
 
 
 def fast_samplers(policy: DiffusionPolicy, spec, backend: str = DEFAULT_BACKEND):  # type: ignore[no-untyped-def]

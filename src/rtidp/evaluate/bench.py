@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from rtidp.control.controller import RTIController
+from rtidp.deploy import DEFAULT_BACKEND
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.model.runtime import make_eps, sample_shape
 from rtidp.sampling.base import EpsFn
@@ -68,32 +69,33 @@ PAPER_LOOP = "paper-loop"
 """A bench 'backend' that times RTI as the paper's code runs it (rtidp.evaluate.paper_loop), eager PyTorch."""
 
 
-def _paper_ms(policy: DiffusionPolicy, spec: SamplerSpec, obs: torch.Tensor, n_calls: int, warmup: int,
-              seed: int) -> tuple[list[float], list[float]]:
-    from rtidp.evaluate.paper_loop import PaperRTILoop
+def _steady_runner(policy: DiffusionPolicy, spec: SamplerSpec, backend: str, obs: torch.Tensor,
+                   seed: int) -> tuple[Callable[[], Any], Callable[[], float]]:
+    """(one steady-state prediction, the NFE of the last one) for `spec` on `backend`, after an untimed first call.
 
-    loop = PaperRTILoop(policy, spec.rti_steps)
-    g = torch.Generator().manual_seed(seed)
-    loop.predict(obs, g)  # the full denoise, untimed
-    return _timed(lambda: loop.predict(obs, g), n_calls, warmup), [float(len(spec.rti_steps))] * n_calls
+    Each call hands over the newest observation of `obs` and executes one action, so RTI's warm start continues the
+    chunk after one executed action; 'paper-loop' runs rtidp.evaluate.paper_loop on the whole window instead."""
+    if backend == PAPER_LOOP:
+        from rtidp.evaluate.paper_loop import PaperRTILoop
+
+        loop = PaperRTILoop(policy, spec.rti_steps)
+        g = torch.Generator().manual_seed(seed)
+        loop.predict(obs, g)  # the full denoise, untimed
+        return (lambda: loop.predict(obs, g)), (lambda: float(len(spec.rti_steps)))
+    ctl = RTIController.from_policy(policy, spec, n_action_steps=1, backend=backend,
+                                    generator=torch.Generator().manual_seed(seed))
+    newest = obs[:, -1]
+    ctl.select_action(newest)  # RTI's full denoise, untimed
+    return (lambda: ctl.select_action(newest)), (lambda: ctl.last_nfe)
 
 
 def _predict_ms(
     policy: DiffusionPolicy, spec: SamplerSpec, backend: str, obs: torch.Tensor, n_calls: int, warmup: int, seed: int
 ) -> tuple[list[float], list[float]]:
-    """Per-call milliseconds and NFE of steady-state predictions through the controller (RTI: warm starts only).
-
-    Each call hands the controller the newest observation of `obs` and gets one action back, predicting every
-    time (one action per prediction), so RTI's warm start continues the chunk after one executed action.
-    """
-    if backend == PAPER_LOOP:
-        return _paper_ms(policy, spec, obs, n_calls, warmup, seed)
-    ctl = RTIController.from_policy(policy, spec, n_action_steps=1, backend=backend,
-                                    generator=torch.Generator().manual_seed(seed))
-    newest = obs[:, -1]
-    ctl.select_action(newest)  # RTI's full denoise, untimed
+    """Per-call milliseconds and NFE of steady-state predictions (RTI: warm starts only, checked)."""
+    call, last_nfe = _steady_runner(policy, spec, backend, obs, seed)
     nfe: list[float] = []
-    ms = _timed(lambda: ctl.select_action(newest), n_calls, warmup, lambda: nfe.append(ctl.last_nfe))
+    ms = _timed(call, n_calls, warmup, lambda: nfe.append(last_nfe()))
     nfe = nfe[warmup:]
     fixed = spec.refresh is None and spec.escalate is None  # else the NFE of a warm prediction varies by design
     if spec.kind == "rti" and fixed and any(n != len(spec.rti_steps) for n in nfe):
@@ -105,7 +107,7 @@ def bench(
     policy: DiffusionPolicy,
     specs: Sequence[SamplerSpec],
     batches: Sequence[int] = (1, 10),
-    backend: str = "graph",
+    backend: str = DEFAULT_BACKEND,
     n_calls: int = 200,
     warmup: int = 20,
     obs: torch.Tensor | None = None,
@@ -116,7 +118,7 @@ def bench(
     overhead = pred_ms_median / (nfe * forward_ms_median): 1 means the network is all the cost.
     speedup_vs_first_spec: the first spec's pred_ms_median over this one's, at the same batch.
     obs: real observation histories (N, To, O); None: random ones.
-    backend: a controller backend (rtidp.deploy.compiled.CONTROLLER_BACKENDS; its forward column is the network
+    backend: a controller backend (rtidp.deploy.CONTROLLER_BACKENDS; its forward column is the network
     alone, traced for 'graph') or 'paper-loop' (RTI specs only: the paper's eager loop; forward: eager).
     """
     if not specs:
@@ -160,21 +162,7 @@ def interleaved(policy: DiffusionPolicy, contenders: Sequence[tuple[str, Sampler
     One row per contender: median / p90 ms over all rounds and the speed-up against the first contender.
     """
     o = _observations(policy, obs, 1, seed)
-    newest = o[:, -1]
-    runners: list[Callable[[], Any]] = []
-    for backend, spec in contenders:
-        if backend == PAPER_LOOP:
-            from rtidp.evaluate.paper_loop import PaperRTILoop
-
-            loop = PaperRTILoop(policy, spec.rti_steps)
-            g = torch.Generator().manual_seed(seed)
-            loop.predict(o, g)
-            runners.append(lambda loop=loop, g=g: loop.predict(o, g))
-        else:
-            ctl = RTIController.from_policy(policy, spec, n_action_steps=1, backend=backend,
-                                            generator=torch.Generator().manual_seed(seed))
-            ctl.select_action(newest)
-            runners.append(lambda ctl=ctl: ctl.select_action(newest))
+    runners = [_steady_runner(policy, spec, backend, o, seed)[0] for backend, spec in contenders]
     times: list[list[float]] = [[] for _ in contenders]
     with torch.inference_mode():
         for run in runners:
@@ -191,7 +179,7 @@ def interleaved(policy: DiffusionPolicy, contenders: Sequence[tuple[str, Sampler
     return rows
 
 
-def startup(policy: DiffusionPolicy, spec: SamplerSpec, backend: str = "graph") -> dict[str, float]:
+def startup(policy: DiffusionPolicy, spec: SamplerSpec, backend: str = DEFAULT_BACKEND) -> dict[str, float]:
     """Seconds from nothing to the first warm-start action at batch 1: building the controller (network trace),
     its first call (the full denoise) and its first warm call (the compiled warm step: traced into an empty
     compile cache, then loaded from it)."""

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from tqdm import tqdm
 
+from rtidp.deploy import DEFAULT_BACKEND
 from rtidp.evaluate.metrics import nfe_histogram_text
 from rtidp.evaluate.rollout import EvalConfig, evaluate, group_per_worker
 from rtidp.sampling.factory import SamplerSpec
@@ -220,7 +221,7 @@ def compare(
     threads: int = 2,
     max_steps: int | None = None,
     progress: bool = True,
-    backend: str = "graph",
+    backend: str = DEFAULT_BACKEND,
     trust_pickle: bool = False,
 ) -> list[dict[str, Any]]:
     """Evaluate every row on the same seeds, then time each at batch 1; returns one result dict per row."""

@@ -20,6 +20,7 @@ import torch
 from tqdm import tqdm
 
 from rtidp.control.controller import RTIController
+from rtidp.deploy import CONTROLLER_BACKENDS, DEFAULT_BACKEND
 from rtidp.envs.registry import default_max_steps, make_env
 from rtidp.evaluate.metrics import summarise
 from rtidp.evaluate.results import EpisodeGroup, EpisodeResult, EvalSummary
@@ -46,7 +47,7 @@ class EvalConfig:
     video_dir: str | None = None
     video_episodes: int = 2
     trust_pickle: bool = False  # diffusion_policy .ckpt: admit globals outside the allowlist
-    backend: str = "graph"  # rtidp.deploy.compiled.CONTROLLER_BACKENDS; the default is checked against eager when built
+    backend: str = DEFAULT_BACKEND  # one of rtidp.deploy.CONTROLLER_BACKENDS; the default is checked against eager when built
 
     def __post_init__(self) -> None:
         def positive(name: str, v: object, low: int = 1, optional: bool = False) -> None:
@@ -64,8 +65,6 @@ class EvalConfig:
         positive("warmup_calls", self.warmup_calls, 0)
         positive("threads_per_worker (--threads)", self.threads_per_worker, optional=True)
         positive("video_episodes (--video-episodes)", self.video_episodes, 0)
-        from rtidp.deploy.compiled import CONTROLLER_BACKENDS
-
         if self.backend not in CONTROLLER_BACKENDS:
             raise ValueError(f"backend must be one of {CONTROLLER_BACKENDS}, got {self.backend!r}")
         if self.start not in ("dp", "gym"):

@@ -91,6 +91,15 @@ def _example(policy: DiffusionPolicy, batch: int) -> tuple[torch.Tensor, torch.T
     return torch.zeros((batch, *sample_shape(policy))), torch.zeros(batch), torch.zeros(batch, c)
 
 
+def frozen_trace(module: torch.nn.Module, example: tuple[torch.Tensor, ...], optimize: bool = False) -> torch.jit.ScriptModule:
+    """A frozen TorchScript trace of an inference module (plus optimize_for_inference if `optimize`)."""
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        warnings.simplefilter("ignore", DeprecationWarning)  # TorchScript is deprecated in 2.13 but works
+        frozen = torch.jit.freeze(torch.jit.trace(module, example, check_trace=False).eval())
+        return torch.jit.optimize_for_inference(frozen) if optimize else frozen
+
+
 class TracedEps:
     """Frozen TorchScript traces of the network: one for all input shapes if `dynamic`, else one per shape."""
 
@@ -106,12 +115,7 @@ class TracedEps:
         return sample.shape, global_cond.shape
 
     def _trace(self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor) -> torch.jit.ScriptModule:
-        with torch.no_grad(), warnings.catch_warnings():
-            warnings.simplefilter("ignore", torch.jit.TracerWarning)
-            warnings.simplefilter("ignore", DeprecationWarning)  # TorchScript is deprecated in 2.13 but works
-            traced = torch.jit.trace(self.model, (sample, timestep, global_cond), check_trace=False)
-            frozen = torch.jit.freeze(traced.eval())
-            return torch.jit.optimize_for_inference(frozen) if self.optimize else frozen
+        return frozen_trace(self.model, (sample, timestep, global_cond), self.optimize)
 
     def __call__(self, sample: torch.Tensor, timestep: torch.Tensor | int, global_cond: torch.Tensor) -> torch.Tensor:
         t = graph_timestep(timestep, sample.shape[0])

@@ -38,19 +38,31 @@ class DDPMStep:
             self._coeffs[t] = (b_t ** (0.5), a_t ** (0.5), x0_coeff, x_coeff, std)  # type: ignore[assignment]
         return self._coeffs[t]
 
-    def __call__(
-        self, model_output: torch.Tensor, t: torch.Tensor | int, sample: torch.Tensor, generator: torch.Generator | None
-    ) -> torch.Tensor:
-        if not self.fast:
-            return self.scheduler.step(model_output, t, sample, generator=generator).prev_sample
-        sb, sa, c0, cx, std = self.coeffs(int(t))
+    def apply(self, model_output: torch.Tensor, t: int, sample: torch.Tensor, noise: torch.Tensor | None) -> torch.Tensor:
+        """The fast step with its variance noise given (None where t = 0): __call__'s arithmetic, also what the
+        compiled graphs of rtidp.deploy.graph trace."""
+        sb, sa, c0, cx, std = self.coeffs(t)
         x0 = (sample - sb * model_output) / sa
         if self.scheduler.config.clip_sample:
             r = self.scheduler.config.clip_sample_range
             x0 = x0.clamp(-r, r)
         prev = c0 * x0 + cx * sample
         if std is not None:
-            noise = torch.randn(model_output.shape, generator=generator, device=model_output.device,
-                                dtype=model_output.dtype)
             prev = prev + std * noise
         return prev
+
+    def adds_noise(self, t: int) -> bool:
+        """Whether the step at t draws variance noise (every t > 0)."""
+        return self.coeffs(t)[4] is not None
+
+    def __call__(
+        self, model_output: torch.Tensor, t: torch.Tensor | int, sample: torch.Tensor, generator: torch.Generator | None
+    ) -> torch.Tensor:
+        if not self.fast:
+            return self.scheduler.step(model_output, t, sample, generator=generator).prev_sample
+        t = int(t)
+        noise = None
+        if self.adds_noise(t):
+            noise = torch.randn(model_output.shape, generator=generator, device=model_output.device,
+                                dtype=model_output.dtype)
+        return self.apply(model_output, t, sample, noise)

@@ -35,6 +35,14 @@ def _tail(chunk: torch.Tensor, n: int, tail: str) -> torch.Tensor:
     return (last + k * (last - chunk[:, -2:-1])).clamp(-1.0, 1.0)
 
 
+def shift_each(chunk: torch.Tensor, n: torch.Tensor, tail: str = "repeat") -> torch.Tensor:
+    """shift_chunk with a (B,) tensor of counts, one per row, without a branch on their values (so it traces)."""
+    T = chunk.shape[1]
+    full = torch.cat([chunk, _tail(chunk, T, tail)], dim=1)
+    idx = (torch.arange(T, device=chunk.device)[None, :] + n.to(chunk.device).long()[:, None]).clamp(0, 2 * T - 1)
+    return torch.gather(full, 1, idx[:, :, None].expand(-1, -1, chunk.shape[2]))
+
+
 def shift_chunk(chunk: torch.Tensor, n: int | torch.Tensor, tail: str = "repeat") -> torch.Tensor:
     """Drop the first n steps of a (B, T, A) chunk and fill n steps at the end: the last step repeated
     (tail 'repeat', the paper's) or linearly extrapolated from the last two (tail 'extrapolate').
@@ -48,10 +56,7 @@ def shift_chunk(chunk: torch.Tensor, n: int | torch.Tensor, tail: str = "repeat"
             raise ValueError(f"per-row shift counts must have shape ({chunk.shape[0]},), got {tuple(n.shape)}")
         if bool((n == n[0]).all()):
             return shift_chunk(chunk, int(n[0]), tail)
-        T = chunk.shape[1]
-        full = torch.cat([chunk, _tail(chunk, T, tail)], dim=1)
-        idx = (torch.arange(T, device=chunk.device)[None, :] + n.to(chunk.device).long()[:, None]).clamp(0, 2 * T - 1)
-        return torch.gather(full, 1, idx[:, :, None].expand(-1, -1, chunk.shape[2]))
+        return shift_each(chunk, n, tail)
     n = int(n)
     if n < 0:
         raise ValueError(f"cannot shift a chunk by a negative count ({n})")

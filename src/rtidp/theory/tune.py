@@ -39,7 +39,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import TYPE_CHECKING, Any, Iterable, Sequence
 
 import numpy as np
 import torch
@@ -47,9 +47,12 @@ import torch
 from rtidp.data.dataset import WindowDataset
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.sampling.full import FullSampler
-from rtidp.sampling.rti import WarmStart, parse_steps
+from rtidp.sampling.rti import GUESS_MODES, WarmStart, parse_steps
 from rtidp.theory.contraction import cumulative_factors, step_factors
 from rtidp.theory.lipschitz import estimate_lipschitz
+
+if TYPE_CHECKING:
+    from rtidp.sampling.factory import SamplerSpec
 
 CRITERIA = ("empirical", "deviation", "bound", "local")
 
@@ -198,6 +201,8 @@ def tune_k(
         raise NotImplementedError("tune-k does not support obs-inpainting policies (their sample holds observations too)")
     if criterion not in CRITERIA:
         raise ValueError(f"unknown criterion {criterion!r}; expected one of {CRITERIA}")
+    if guess not in GUESS_MODES:
+        raise ValueError(f"guess must be one of {GUESS_MODES}, got {guess!r}")
     if split not in ("val", "train"):
         raise ValueError(f"split must be 'val' or 'train', got {split!r}")
     n_train = policy.cfg.noise.num_train_timesteps
@@ -231,15 +236,12 @@ def tune_k(
     target, states = _denoise(sampler, policy, start_noise(1), cond_next, full, 3 * seed + 1, record=ks)
     other, _ = _denoise(sampler, policy, start_noise(2), cond_next, full, 3 * seed + 2)
     floor = _rms(other, target)
-    abar = sampler.scheduler.alphas_cumprod
 
-    def start(k: int) -> torch.Tensor:  # the sample at K' = k: the guess itself, or re-noised to k
+    def start(k: int) -> torch.Tensor:  # the sample at K' = k: the guess itself, or re-noised to k (WarmStart's q)
         if guess_mode == "raw" or k == 0:
             return guess
-        return abar[k].sqrt() * guess + (1 - abar[k]).sqrt() * start_noise(1)
+        return sampler.scheduler.add_noise(guess, start_noise(1), torch.tensor([k]))
 
-    if guess_mode not in ("raw", "renoise"):
-        raise ValueError(f"guess must be 'raw' or 'renoise', got {guess_mode!r}")
     rti = [_denoise(sampler, policy, start(k), cond_next, torch.arange(k, -1, -1), 3 * seed + 1)[0] for k in ks]
     empirical = [_rms(out, target) for out in rti]
 
@@ -350,3 +352,13 @@ def load_method(path: str | Path) -> dict[str, Any]:
             raise StepsFileError(f"{path}: 'n_action_steps' must be a positive integer, got {n!r}")
         method["n_action_steps"] = n
     return method
+
+
+def load_spec(path: str | Path) -> tuple["SamplerSpec", int | None]:
+    """The RTI sampler a steps file describes (its list and stored method over SamplerSpec's defaults) and the
+    actions per prediction it stores (None: not stored)."""
+    from rtidp.sampling.factory import SamplerSpec
+
+    method = load_method(path)
+    n = method.pop("n_action_steps", None)
+    return SamplerSpec("rti", rti_steps=tuple(load_steps(path)), **method), n
