@@ -14,6 +14,7 @@ Usage: python scripts/robomimic_compare.py --task lift [--episodes 50] [--out re
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import time
@@ -22,7 +23,7 @@ from pathlib import Path
 from rtidp.evaluate.compare import RTI_CLIP_FACTOR, Row, compare, format_markdown, write_outputs
 from rtidp.evaluate.search import (DEFAULT_KS, Evaluation, SearchSettings, cached_candidates, dp_reference,
                                    lists_from_ks, search_steps)
-from rtidp.sampling.factory import SamplerSpec
+from rtidp.sampling.factory import RTI_DEFAULT, SamplerSpec
 from rtidp.theory.tune import load_steps
 
 CLIP_FACTOR = RTI_CLIP_FACTOR  # 10
@@ -40,7 +41,7 @@ def search(name: str, checkpoint: str, clip: float | None, auto: list[int] | Non
     lists = list(lists_from_ks([int(k) for k in args.ks.split(",")]))
     if auto and tuple(auto) not in lists:
         lists.append(tuple(auto))
-    settings = SearchSettings(checkpoint, tuple(lists), seed_start=args.tune_seed_start, episodes=args.episodes,
+    settings = SearchSettings(checkpoint, tuple(lists), seed_start=args.tune_seed_start, episodes=args.search_episodes,
                               tolerance=args.tolerance, max_steps=args.max_steps, clip_factor=clip, n_action_steps=1,
                               workers=args.workers, cache=args.cache)
     candidates = [list(x) for x in settings.ordered()]
@@ -82,7 +83,7 @@ def search_markdown(search_out: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--task", required=True, choices=["lift", "can"])
+    ap.add_argument("--task", required=True, choices=["lift", "can", "square"])
     ap.add_argument("--raw", help="policy trained on raw gripper actions (default checkpoints/<task>.safetensors)")
     ap.add_argument("--scaled", help="policy trained with gripper/10 (default checkpoints/<task>_scale.safetensors)")
     ap.add_argument("--episodes", type=int, default=50)
@@ -96,15 +97,19 @@ def main() -> None:
     ap.add_argument("--out", help="default results/robomimic_<task>")
     ap.add_argument("--clip-k", type=int, help="skip RTI-clip's search and use [K..0] (cached evaluations still listed)")
     ap.add_argument("--scale-k", type=int, help="skip RTI-scale's search and use [K..0]")
-    ap.add_argument("--skip-rows", default="", help="comma-separated row kinds to leave out: dp-scaled, ddim-scale")
+    ap.add_argument("--skip-rows", default="", help="comma-separated row kinds to leave out: dp-scaled, ddim-scale, ddim (every DDIM row)")
+    ap.add_argument("--search-episodes", type=int, help="episodes per search evaluation (default: --episodes)")
+    ap.add_argument("--default-row", action="store_true",
+                    help="also compare rtidp's default warm start (RTI_DEFAULT with the clip guess) on the raw policy")
     ap.add_argument("--search-only", action="store_true", help="stop after the search (search.{json,md}); no comparison")
     ap.add_argument("--no-cache", action="store_true", help="re-run search evaluations recorded in runs/eval_cache/<task>.jsonl")
     args = ap.parse_args()
     from rtidp.cli import set_checkout_defaults
 
     set_checkout_defaults()
+    args.search_episodes = args.search_episodes or args.episodes
     args.skip = {x.strip() for x in args.skip_rows.split(",") if x.strip()}
-    if unknown := args.skip - {"dp-scaled", "ddim-scale"}:  # checked before minutes of search, not after
+    if unknown := args.skip - {"dp-scaled", "ddim-scale", "ddim"}:  # checked before minutes of search, not after
         ap.error(f"--skip-rows: unknown row kinds {sorted(unknown)}")
     args.cache = None if args.no_cache else Path(f"runs/eval_cache/{args.task}.jsonl")
     raw = args.raw or f"checkpoints/{args.task}.safetensors"
@@ -120,8 +125,8 @@ def main() -> None:
         if auto[key] is None:
             print(f"note: {f} not found (run rtidp tune-k); searching without the automatic K' candidate")
 
-    print(f"search on seeds {args.tune_seed_start}..{args.tune_seed_start + args.episodes - 1}", flush=True)
-    dp = dp_reference(SearchSettings(raw, seed_start=args.tune_seed_start, episodes=args.episodes,
+    print(f"search on seeds {args.tune_seed_start}..{args.tune_seed_start + args.search_episodes - 1}", flush=True)
+    dp = dp_reference(SearchSettings(raw, seed_start=args.tune_seed_start, episodes=args.search_episodes,
                                      tolerance=args.tolerance, max_steps=args.max_steps, workers=args.workers,
                                      cache=args.cache))
     dp_tune = dp.record()
@@ -130,7 +135,7 @@ def main() -> None:
     fixed = {k: None if v is None else list(range(v, -1, -1)) for k, v in (("clip", args.clip_k), ("scale", args.scale_k))}
     clip = search("RTI-clip", raw, CLIP_FACTOR, auto["clip"], dp, args, fixed["clip"])
     scale = search("RTI-scale", scaled, None, auto["scale"], dp, args, fixed["scale"])
-    search_out = {"task": args.task, "tune_seed_start": args.tune_seed_start, "episodes": args.episodes,
+    search_out = {"task": args.task, "tune_seed_start": args.tune_seed_start, "episodes": args.search_episodes,
                   "tolerance": args.tolerance, "dp": dp_tune, "target": target, "searches": [clip, scale],
                   "candidate_ks": args.ks}
     (out / "search.json").write_text(json.dumps(search_out, indent=2) + "\n")
@@ -145,11 +150,15 @@ def main() -> None:
         rows.append(Row("DP (DDPM-100, 8 actions), scaled policy", SamplerSpec("ddpm"), 8, scaled))
     # DDIM with each RTI step count; scale's may be left out when it differs from clip's
     ddim_lens = [len(s)] if len(c) == len(s) else ([] if "ddim-scale" in args.skip else [len(s)]) + [len(c)]
+    ddim_lens = [] if "ddim" in args.skip else ddim_lens
     rows += [Row(f"DDIM-{n} cold, 1 action", SamplerSpec("ddim", n), 1, raw) for n in ddim_lens]
     rows += [
         Row(f"RTI-clip {c}", SamplerSpec("rti", rti_steps=tuple(c), clip_factor=CLIP_FACTOR), 1, raw),
         Row(f"RTI-scale {s}", SamplerSpec("rti", rti_steps=tuple(s)), 1, scaled),
     ]
+    if args.default_row:
+        d = dataclasses.replace(RTI_DEFAULT, clip_factor=CLIP_FACTOR)
+        rows.append(Row(f"RTI-clip default {list(d.rti_steps)} renoise, 8 actions", d, 8, raw))
     results = compare(raw, rows, args.episodes, args.seed_start, args.workers, args.latency_calls,
                       max_steps=args.max_steps)
     header = (

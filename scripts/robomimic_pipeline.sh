@@ -2,10 +2,10 @@
 # Regenerate one robosuite task end to end: scripted demos -> raw and gripper/10 policies -> automatic K'
 # for each -> the DP / DDIM / RTI-clip / RTI-scale comparison. Each stage is skipped when its output exists
 # (delete it to redo); training resumes from runs/<name>/latest.safetensors if a run was interrupted.
-# Usage: bash scripts/robomimic_pipeline.sh lift|can
+# Usage: bash scripts/robomimic_pipeline.sh lift|can|square
 set -euo pipefail
 cd "$(dirname "$0")/.."
-task=${1:?usage: robomimic_pipeline.sh lift|can}
+task=${1:?usage: robomimic_pipeline.sh lift|can|square}
 . .venv/bin/activate
 out=results/robomimic_$task
 mkdir -p "$out" checkpoints

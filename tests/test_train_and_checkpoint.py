@@ -62,7 +62,7 @@ def test_policy_checkpoint_round_trip_bit_exact(tmp_path):
     q = load_policy(tmp_path / "t.safetensors")
     ema = tr.ema_weights()
     for k, v in q.model.state_dict().items():
-        assert torch.equal(v, ema[k]), k
+        assert torch.equal(v, ema["model"][k]), k
 
 
 def _rewrite_meta(src, dst, edit):

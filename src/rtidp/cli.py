@@ -43,7 +43,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         print(f"resumed from {args.resume} at step {trainer.step}")
     print(
         f"training on {trainer.data.n_train_episodes} episodes ({len(trainer.data.train_windows)} windows), "
-        f"validating on {trainer.data.n_val_episodes}; {sum(p.numel() for p in trainer.policy.model.parameters()) / 1e6:.2f} M parameters"
+        f"validating on {trainer.data.n_val_episodes}; {trainer.policy.n_parameters() / 1e6:.2f} M parameters"
     )
     path = trainer.run(args.max_steps)
     print(f"step {trainer.step}, wall time {trainer.wall_time:.0f} s; policy written to {path}")
@@ -110,7 +110,7 @@ def cmd_import(args: argparse.Namespace) -> int:
     m = policy.cfg.model
     print(f"imported {policy_format(src)} policy {src} -> {out}: task {policy.cfg.task}, obs {m.obs_dim} x {policy.n_obs_steps}, "
           f"action {m.action_dim}, horizon {policy.horizon}, down_dims {list(m.down_dims)}, "
-          f"{sum(p.numel() for p in policy.model.parameters()) / 1e6:.2f} M parameters")
+          f"{policy.n_parameters() / 1e6:.2f} M parameters")
     return 0
 
 
@@ -550,7 +550,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.set_defaults(func=cmd_import)
 
     d = sub.add_parser("demos", help="scripted-expert demonstrations in robosuite, written as robomimic hdf5")
-    d.add_argument("task", choices=["lift_lowdim", "can_lowdim"])
+    d.add_argument("task", choices=["lift_lowdim", "can_lowdim", "square_lowdim"])
     d.add_argument("--episodes", type=int, default=200, help="successful demonstrations to keep")
     d.add_argument("--out", required=True, help="output .hdf5 file")
     d.add_argument("--workers", type=int, default=2)

@@ -194,6 +194,38 @@ class TrainConfig:
         _require(_is_num(self.ema_max_decay) and 0 <= self.ema_max_decay < 1, "train.ema_max_decay", "must be in [0, 1)", self.ema_max_decay)
 
 
+ENCODERS = ("small_cnn", "resnet18_gn")
+
+
+@dataclass
+class VisionConfig:
+    """Image observations (Push-T image): each flat observation is `lowdim_dim` low-dimensional values followed by
+    an image of `image_shape` (C, H, W) in [0, 1]; the encoder maps a centre/random crop of `crop` pixels to
+    `feature_dim` features. encoder None: a low-dimensional policy."""
+
+    encoder: str | None = None
+    lowdim_dim: int = 2
+    image_shape: tuple[int, int, int] = (3, 96, 96)
+    crop: int = 84
+    feature_dim: int = 64
+    width: int = 32  # small_cnn's channel width
+
+    def __post_init__(self) -> None:
+        _require(self.encoder is None or self.encoder in ENCODERS, "vision.encoder", f"must be one of {ENCODERS} or null",
+                 self.encoder)
+        for name, low in (("lowdim_dim", 0), ("crop", 8), ("feature_dim", 1), ("width", 16)):
+            _int_at_least(self, "vision", name, low)
+        _require(len(self.image_shape) == 3 and all(_is_int(d) and d >= 1 for d in self.image_shape) and self.image_shape[0] == 3,
+                 "vision.image_shape", "must be (3, H, W)", self.image_shape)
+        _require(self.crop <= min(self.image_shape[1:]), "vision.crop", f"must fit in the image {self.image_shape[1:]}", self.crop)
+        _require(self.width % 16 == 0, "vision.width", "must be a multiple of 16 (GroupNorm groups of 16 channels)", self.width)
+
+    @property
+    def image_dim(self) -> int:
+        c, h, w = self.image_shape
+        return c * h * w
+
+
 METHODS = ("dp", "sdp", "cp")
 """dp: Diffusion Policy (DDPM, one diffusion step per chunk); sdp: Streaming Diffusion Policy (per-position noise
 levels rising along the horizon); cp: Consistency Policy (a consistency-trajectory student of a DP teacher)."""
@@ -248,6 +280,13 @@ class PolicyConfig:
     method: str = "dp"
     sdp: StreamingConfig = field(default_factory=StreamingConfig)
     cp: ConsistencyConfig = field(default_factory=ConsistencyConfig)
+    vision: VisionConfig = field(default_factory=VisionConfig)
+
+    @property
+    def cond_dim_per_step(self) -> int:
+        """Conditioning features per observed step: the obs itself, or low-dim values + image features."""
+        v = self.vision
+        return self.model.obs_dim if v.encoder is None else v.lowdim_dim + v.feature_dim
 
     def __post_init__(self) -> None:
         _require(isinstance(self.task, str) and bool(self.task), "task", "must be a non-empty string", self.task)
@@ -267,6 +306,13 @@ class PolicyConfig:
                  self.data.horizon)
         _require(all(-self.model.action_dim <= d < self.model.action_dim for d in self.discrete.dims), "discrete.dims",
                  f"must index the {self.model.action_dim} action dims", self.discrete.dims)
+        if self.vision.encoder is not None:
+            v = self.vision
+            _require(self.model.obs_dim == v.lowdim_dim + v.image_dim, "model.obs_dim",
+                     f"must be vision.lowdim_dim + the image's C*H*W ({v.lowdim_dim + v.image_dim}) for an image policy",
+                     self.model.obs_dim)
+            _require(self.model.obs_as_global_cond and not self.data.obs_index, "vision.encoder",
+                     "needs model.obs_as_global_cond true and no data.obs_index", self.vision.encoder)
         _require(not self.data.obs_index or len(self.data.obs_index) == self.model.obs_dim, "data.obs_index",
                  f"must reorder all model.obs_dim ({self.model.obs_dim}) columns", self.data.obs_index)
 

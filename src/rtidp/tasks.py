@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 PUSHT = "pusht_state"
+PUSHT_IMAGE = "pusht_image"  # the 96x96 frame + agent position (rtidp.envs.pusht_image)
+PUSHT_TASKS = (PUSHT, PUSHT_IMAGE)
 PUSHT_MAX_STEPS = 300  # Diffusion Policy's Push-T episode cap
 
 OBS_KEYS = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
@@ -26,6 +28,10 @@ TASKS: dict[str, TaskSpec] = {
     "can_lowdim": TaskSpec(
         "PickPlaceCan", 23, 400, ("Can_pos", "Can_quat", "Can_to_robot0_eef_pos", "Can_to_robot0_eef_quat")
     ),
+    "square_lowdim": TaskSpec(
+        "NutAssemblySquare", 23, 400,
+        ("SquareNut_pos", "SquareNut_quat", "SquareNut_to_robot0_eef_pos", "SquareNut_to_robot0_eef_quat"),
+    ),
 }
 
 
@@ -36,9 +42,9 @@ def task_spec(task: str) -> TaskSpec:
 
 
 def available_tasks() -> list[str]:
-    return [PUSHT, *TASKS]
+    return [*PUSHT_TASKS, *TASKS]
 
 
 def default_max_steps(task: str) -> int:
     """Diffusion Policy's episode cap for the task."""
-    return PUSHT_MAX_STEPS if task == PUSHT else task_spec(task).max_steps
+    return PUSHT_MAX_STEPS if task in PUSHT_TASKS else task_spec(task).max_steps

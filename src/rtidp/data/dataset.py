@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from rtidp.config import PolicyConfig
-from rtidp.data.replay import DatasetError, ReplayBuffer, pusht_lowdim_obs
+from rtidp.data.replay import DatasetError, ReplayBuffer, pusht_image_obs, pusht_lowdim_obs
 from rtidp.data.robomimic_hdf5 import LowdimDemos, read_lowdim
 from rtidp.data.windows import downsample_mask, val_mask, window_indices
 from rtidp.tasks import OBS_KEYS, TASKS as ROBOMIMIC_TASKS
@@ -24,10 +24,11 @@ class WindowDataset:
     val_windows: torch.Tensor  # (n_val, horizon) long
     n_train_episodes: int
     n_val_episodes: int
+    obs_steps: int | None = None  # gather only a window's first obs_steps observations (image policies); None: all
 
     def batch(self, windows: torch.Tensor, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         rows = windows[idx]
-        return self.obs[rows], self.action[rows]
+        return self.obs[rows[:, : self.obs_steps]], self.action[rows]
 
 
 def load_task_arrays(cfg: PolicyConfig) -> tuple[ReplayBuffer | LowdimDemos, np.ndarray, np.ndarray]:
@@ -36,9 +37,9 @@ def load_task_arrays(cfg: PolicyConfig) -> tuple[ReplayBuffer | LowdimDemos, np.
     pusht_state reads Diffusion Policy's zarr replay buffer; the robosuite tasks read a robomimic hdf5 file
     (ours from `rtidp demos`, or a real robomimic low_dim.hdf5) with DP's low-dim observation keys.
     """
-    if cfg.task == "pusht_state":
+    if cfg.task in ("pusht_state", "pusht_image"):
         buffer: ReplayBuffer | LowdimDemos = ReplayBuffer(cfg.data.resolved_path())
-        obs = pusht_lowdim_obs(buffer)  # type: ignore[arg-type]
+        obs = (pusht_lowdim_obs if cfg.task == "pusht_state" else pusht_image_obs)(buffer)  # type: ignore[arg-type]
         action = buffer.get("action").astype(np.float32)  # type: ignore[union-attr]
     elif cfg.task in ROBOMIMIC_TASKS:
         if not cfg.data.path:
@@ -46,7 +47,7 @@ def load_task_arrays(cfg: PolicyConfig) -> tuple[ReplayBuffer | LowdimDemos, np.
         buffer = read_lowdim(cfg.data.resolved_path(), OBS_KEYS)
         obs, action = buffer.obs, buffer.action
     else:
-        raise DatasetError(f"unknown task {cfg.task!r}; available: {['pusht_state', *ROBOMIMIC_TASKS]}")
+        raise DatasetError(f"unknown task {cfg.task!r}; available: {['pusht_state', 'pusht_image', *ROBOMIMIC_TASKS]}")
     for name, arr, dim in (("obs", obs, cfg.model.obs_dim), ("action", action, cfg.model.action_dim)):
         if arr.shape[-1] != dim:
             raise DatasetError(f"{buffer.path}: {name} has {arr.shape[-1]} dims, config model.{name}_dim is {dim}")
@@ -76,4 +77,5 @@ def build_dataset(cfg: PolicyConfig) -> WindowDataset:
         val_windows=torch.from_numpy(vw),
         n_train_episodes=int(train.sum()),
         n_val_episodes=int(val.sum()),
+        obs_steps=d.n_obs_steps if cfg.vision.encoder else None,
     )

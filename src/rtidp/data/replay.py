@@ -81,3 +81,12 @@ def pusht_lowdim_obs(buffer: ReplayBuffer) -> np.ndarray:
     keypoint = buffer.get("keypoint")
     state = buffer.get("state")
     return np.concatenate([keypoint.reshape(len(keypoint), -1), state[:, :2]], axis=-1).astype(np.float32)
+
+
+def pusht_image_obs(buffer: ReplayBuffer) -> np.ndarray:
+    """Diffusion Policy's `pusht_image` observation, flat: agent position (2), then the frame (3, 96, 96) in [0, 1]."""
+    from rtidp.data.images import flat_image_obs
+
+    img = buffer.get("img")
+    state = buffer.get("state")
+    return flat_image_obs(img, state[:, :2])

@@ -98,7 +98,7 @@ class CompiledWarm:
     def _example(self, batch: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
         g = torch.Generator().manual_seed(seed)
         shape = (batch, self.policy.horizon, self.policy.sample_dim)
-        c = self.policy.n_obs_steps * self.policy.cfg.model.obs_dim
+        c = self.policy.global_cond_dim
         return (torch.rand((batch, c), generator=g) * 2 - 1, torch.rand(shape, generator=g) * 2 - 1,
                 torch.randint(0, 3, (batch,), generator=g), torch.randn((self.graph.n_noise, *shape), generator=g))
 

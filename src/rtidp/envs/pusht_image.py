@@ -14,17 +14,20 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from rtidp.data.images import IMAGE_SIZE, dataset_image
 from rtidp.envs.pusht import WORKSPACE, PushTKeypointsEnv, StartMode
 
-IMAGE_SIZE = 96
 
+class FlatPushTImageEnv(gym.ObservationWrapper):
+    """PushTImageEnv with the flat observation the policies take (flat_image_obs of one frame)."""
 
-def dataset_image(img: np.ndarray) -> np.ndarray:
-    """A `data/img` frame (96, 96, 3) in 0..255 as the policy's image (3, 96, 96) in [0, 1] (DP's conversion)."""
-    img = np.asarray(img, dtype=np.float32)
-    if img.shape[-3:] != (IMAGE_SIZE, IMAGE_SIZE, 3):
-        raise ValueError(f"expected frames (..., {IMAGE_SIZE}, {IMAGE_SIZE}, 3), got {img.shape}")
-    return np.moveaxis(img, -1, -3) / 255.0
+    def __init__(self, env: "PushTImageEnv") -> None:
+        super().__init__(env)
+        dim = 2 + 3 * IMAGE_SIZE * IMAGE_SIZE
+        self.observation_space = spaces.Box(0.0, WORKSPACE, shape=(dim,), dtype=np.float32)
+
+    def observation(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        return np.concatenate([observation["agent_pos"], observation["image"].reshape(-1)]).astype(np.float32)
 
 
 class PushTImageEnv(gym.Env):

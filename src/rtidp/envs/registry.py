@@ -16,6 +16,10 @@ def make_env(task: str, start: str = "dp", max_episode_steps: int | None = None)
         from rtidp.envs.pusht import PushTKeypointsEnv
 
         return PushTKeypointsEnv(start=start, max_episode_steps=steps)  # type: ignore[arg-type]
+    if task == "pusht_image":
+        from rtidp.envs.pusht_image import FlatPushTImageEnv, PushTImageEnv
+
+        return FlatPushTImageEnv(PushTImageEnv(start=start, max_episode_steps=steps))  # type: ignore[arg-type]
     from rtidp.envs.robosuite_lowdim import RobosuiteLowdimEnv
 
     return RobosuiteLowdimEnv(task, max_episode_steps=steps)

@@ -24,7 +24,7 @@ from rtidp.sampling.consistency import CLEAN
 from rtidp.sampling.factory import BASELINE_KINDS, SamplerSpec
 
 COLUMNS = ("sampler", "batch", "backend", "nfe", "pred_ms_median", "pred_ms_p90", "forward_ms_median",
-           "forward_ms_p90", "overhead", "speedup_vs_first_spec")
+           "forward_ms_p90", "encode_ms_median", "encoder_share", "overhead", "speedup_vs_first_spec")
 
 
 def resized_policy(policy: DiffusionPolicy, down_dims: Sequence[int], seed: int = 0) -> DiffusionPolicy:
@@ -127,6 +127,8 @@ def bench(
     """One row per (batch, spec): prediction and forward latency, NFE, overhead and speed-up (see COLUMNS).
 
     overhead = pred_ms_median / (nfe * forward_ms_median): 1 means the network is all the cost.
+    encode_ms: the observation conditioning alone (normalise, and an image policy's encoder), which every
+    prediction pays once (RTI's warm steps reuse it); encoder_share = encode_ms_median / pred_ms_median.
     speedup_vs_first_spec: the first spec's pred_ms_median over this one's, at the same batch.
     obs: real observation histories (N, To, O); None: random ones.
     backend: a controller backend (rtidp.deploy.CONTROLLER_BACKENDS; its forward column is the network
@@ -146,6 +148,7 @@ def bench(
         for b in batches:
             o = _observations(policy, obs, b, seed)
             fwd = _forward_ms(policy, eps, o, n_calls, warmup, seed)
+            enc = _timed(lambda: policy.global_cond(o), n_calls, warmup)
             first = None
             for spec in specs:
                 slow = spec.kind != "rti" and (spec.num_inference_steps or policy.cfg.noise.num_train_timesteps) >= 50
@@ -160,7 +163,11 @@ def bench(
                     "pred_ms_p90": float(np.percentile(ms, 90)),
                     "forward_ms_median": float(np.median(fwd)),
                     "forward_ms_p90": float(np.percentile(fwd, 90)),
+                    "encode_ms_median": float(np.median(enc)),
+                    "encode_ms_p90": float(np.percentile(enc, 90)),
+                    "encoder": policy.cfg.vision.encoder,
                 }
+                row["encoder_share"] = row["encode_ms_median"] / row["pred_ms_median"]
                 row["overhead"] = row["pred_ms_median"] / (row["nfe"] * row["forward_ms_median"])
                 first = first if first is not None else row
                 row["speedup_vs_first_spec"] = first["pred_ms_median"] / row["pred_ms_median"]

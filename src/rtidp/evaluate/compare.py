@@ -261,12 +261,14 @@ def compare(
 def format_markdown(results: list[dict[str, Any]], header: str = "") -> str:
     """The comparison table; a policy column appears when rows use different checkpoints."""
     with_policy = len({r.get("checkpoint") for r in results}) > 1
+    with_encoder = any(r["latency"].get("encoder") for r in results)  # an image policy: its encoder's share
     lines = [header] if header else []
     lines += [
         "| sampler |" + (" policy |" if with_policy else "")
         + " actions/pred | score (mean ± std) | success | NFE/pred (steady) | NFE/action | NFE distribution (all predictions) "
-        "| pred ms median | pred ms p90 | speed-up vs DP |",
-        "|---|" + ("---|" if with_policy else "") + "---:|---:|---:|---:|---:|---|---:|---:|---:|",
+        "| pred ms median | pred ms p90 |" + (" of which encoder ms (share) |" if with_encoder else "") + " speed-up vs DP |",
+        "|---|" + ("---|" if with_policy else "") + "---:|---:|---:|---:|---:|---|---:|---:|" + ("---:|" if with_encoder else "")
+        + "---:|",
     ]
     for r in results:
         s, lat = r["score"], r["latency"]
@@ -278,7 +280,9 @@ def format_markdown(results: list[dict[str, Any]], header: str = "") -> str:
         lines.append(
             f"| {r['name']} |{policy} {s['n_action_steps']} | {s['score_mean']:.3f} ± {s['score_std']:.3f} | "
             f"{s['success_rate']:.2f} | {nfe} | {per_action:.2f} | {spread} | {lat['pred_ms_median']:.2f} | "
-            f"{lat['pred_ms_p90']:.2f} | {'-' if r['speedup_vs_dp'] is None else format(r['speedup_vs_dp'], '.1f') + 'x'} |"
+            f"{lat['pred_ms_p90']:.2f} |"
+            + (f" {lat['encode_ms_median']:.2f} ({lat['encoder_share']:.0%}) |" if with_encoder else "")
+            + f" {'-' if r['speedup_vs_dp'] is None else format(r['speedup_vs_dp'], '.1f') + 'x'} |"
         )
     return "\n".join(lines) + "\n"
 

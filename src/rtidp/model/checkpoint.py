@@ -1,8 +1,8 @@
 """One self-describing checkpoint file: safetensors tensors plus JSON metadata; no pickle.
 
-Tensor groups: `model/*` (weights used for inference: EMA in a policy file), `obs_normalizer/*`,
-`action_normalizer/*`; resumable training files add `train_model/*` (raw weights), `optim/<i>/<name>`
-and `rng/*`. The JSON under metadata key "rtidp" holds the format tag, the config and run state.
+Tensor groups: `model/*` (weights used for inference: EMA in a policy file), an image policy's `obs_encoder/*`,
+`obs_normalizer/*`, `action_normalizer/*`; resumable training files add `train_model/*` (and `train_obs_encoder/*`,
+raw weights), `optim/<i>/<name>` and `rng/*`. The JSON under metadata key "rtidp" holds the format tag, the config and run state.
 """
 
 from __future__ import annotations
@@ -67,17 +67,23 @@ def read_file(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]
     return tensors, meta
 
 
-def policy_tensors(policy: DiffusionPolicy, weights: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
-    """The tensors of a policy file; `weights` replaces the network's own (e.g. by EMA weights)."""
-    out = {f"model/{k}": v for k, v in (weights or policy.model.state_dict()).items()}
-    for name in ("obs_normalizer", "action_normalizer"):
-        for k, v in getattr(policy, name).state_dict().items():
-            out[f"{name}/{k}"] = v
+def policy_tensors(policy: DiffusionPolicy, weights: dict[str, dict[str, torch.Tensor]] | None = None,
+                   prefix: str = "") -> dict[str, torch.Tensor]:
+    """The tensors of a policy file: each network's group (`model/*`, an image policy's `obs_encoder/*`) and the
+    normalisers. `weights` replaces networks' own state (e.g. by EMA weights), keyed by group name; `prefix`
+    ("train_") names the raw-weight groups of a training file, which hold no normalisers."""
+    weights = weights or {}
+    out = {f"{prefix}{name}/{k}": v for name, net in policy.networks().items()
+           for k, v in weights.get(name, net.state_dict()).items()}
+    if not prefix:
+        for name in ("obs_normalizer", "action_normalizer"):
+            for k, v in getattr(policy, name).state_dict().items():
+                out[f"{name}/{k}"] = v
     return out
 
 
 def save_policy(
-    path: str | Path, policy: DiffusionPolicy, weights: dict[str, torch.Tensor] | None = None, **info: Any
+    path: str | Path, policy: DiffusionPolicy, weights: dict[str, dict[str, torch.Tensor]] | None = None, **info: Any
 ) -> None:
     """Save an inference-only policy file; `info` (step, wall time, command...) goes into the metadata."""
     meta = {"format": FORMAT, "version": VERSION, "kind": "policy", "config": policy.cfg.to_dict(), "info": info}
@@ -90,7 +96,8 @@ def half_precision_copy(src: str | Path, dst: str | Path) -> None:
     tensors, meta = read_file(src)
     if meta.get("kind") != "policy":
         raise CheckpointError(f"{src}: metadata field 'kind' is {meta.get('kind')!r}; only policy files are copied")
-    out = {k: v.half() if k.startswith("model/") and v.dtype == torch.float32 else v for k, v in tensors.items()}
+    nets = ("model/", "obs_encoder/")
+    out = {k: v.half() if k.startswith(nets) and v.dtype == torch.float32 else v for k, v in tensors.items()}
     meta = {**meta, "info": {**meta.get("info", {}), "weights_stored_as": "float16", "copied_from": str(src)}}
     atomic_save(out, meta, dst)
 
@@ -117,7 +124,9 @@ def _check_group(path: Path, prefix: str, found: dict[str, torch.Tensor], expect
             raise CheckpointError(f"{path}: tensor '{prefix}/{k}' contains NaN or inf")
 
 
-def policy_from_tensors(path: Path, tensors: dict[str, torch.Tensor], meta: dict[str, Any], prefix: str = "model") -> DiffusionPolicy:
+def policy_from_tensors(path: Path, tensors: dict[str, torch.Tensor], meta: dict[str, Any], prefix: str = "") -> DiffusionPolicy:
+    """The policy a file describes, with the network groups named `prefix` + name ("train_": a training file's
+    raw weights; "": the inference weights)."""
     if "config" not in meta:
         raise CheckpointError(f"{path}: metadata field 'config' is missing")
     try:
@@ -126,7 +135,7 @@ def policy_from_tensors(path: Path, tensors: dict[str, torch.Tensor], meta: dict
         raise CheckpointError(f"{path}: metadata field 'config' is invalid: {e}") from e
     policy = DiffusionPolicy(cfg)
     for name, module in (
-        (prefix, policy.model),
+        *((prefix + n, net) for n, net in policy.networks().items()),
         ("obs_normalizer", policy.obs_normalizer),
         ("action_normalizer", policy.action_normalizer),
     ):

@@ -1,4 +1,5 @@
-"""A Diffusion Policy on low-dimensional observations: normalisation, conditioning and the noise network.
+"""A Diffusion Policy: normalisation, conditioning (low-dim observations, or an image encoder's features beside
+them) and the noise network.
 
 The policy never loops over denoising steps; a sampler does (see rtidp.sampling).
 """
@@ -12,6 +13,7 @@ from torch import nn
 from rtidp.config import PolicyConfig
 from rtidp.data.normalize import MinMaxNormalizer
 from rtidp.model.unet1d import ConditionalUnet1D
+from rtidp.model.vision import ObsEncoder
 from rtidp.sampling.base import EpsFn
 from rtidp.sampling.full import FullSampler
 from rtidp.sampling.noise import ddpm_scheduler
@@ -28,7 +30,9 @@ class DiffusionPolicy(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.model = ConditionalUnet1D.from_config(cfg.model, cfg.data.n_obs_steps, TIME_COND[cfg.method],
-                                                   cfg.data.horizon if cfg.method == "sdp" else None)
+                                                   cfg.data.horizon if cfg.method == "sdp" else None,
+                                                   cond_dim_per_step=cfg.cond_dim_per_step)
+        self.obs_encoder = ObsEncoder(cfg.vision) if cfg.vision.encoder else None
         self.obs_normalizer = MinMaxNormalizer(cfg.model.obs_dim)
         self.action_normalizer = MinMaxNormalizer(cfg.model.action_dim)
         self.noise_scheduler = ddpm_scheduler(cfg.noise)
@@ -41,6 +45,21 @@ class DiffusionPolicy(nn.Module):
     @property
     def n_obs_steps(self) -> int:
         return self.cfg.data.n_obs_steps
+
+    def networks(self) -> dict[str, nn.Module]:
+        """The trained modules by their policy-file group: the noise network, and an image policy's encoder."""
+        nets: dict[str, nn.Module] = {"model": self.model}
+        if self.obs_encoder is not None:
+            nets["obs_encoder"] = self.obs_encoder
+        return nets
+
+    def n_parameters(self) -> int:
+        return sum(p.numel() for net in self.networks().values() for p in net.parameters())
+
+    @property
+    def global_cond_dim(self) -> int:
+        """Width of the network's conditioning vector: To steps of observation features."""
+        return self.n_obs_steps * self.cfg.cond_dim_per_step
 
     @property
     def inpaint(self) -> bool:
@@ -60,7 +79,16 @@ class DiffusionPolicy(nn.Module):
         return self.n_obs_steps - 1 if s is None else s
 
     def set_normalizers(self, obs: torch.Tensor, action: torch.Tensor) -> None:
-        self.obs_normalizer = MinMaxNormalizer.fit(obs)
+        """Min-max ranges from the data; an image policy's pixels get DP's fixed [0, 1] -> [-1, 1] instead."""
+        if self.obs_encoder is not None:
+            low = self.cfg.vision.lowdim_dim
+            norm = MinMaxNormalizer(obs.shape[-1])
+            fitted = MinMaxNormalizer.fit(obs[..., :low])
+            norm.scale[:low], norm.offset[:low] = fitted.scale, fitted.offset
+            norm.scale[low:], norm.offset[low:] = 2.0, -1.0
+            self.obs_normalizer = norm
+        else:
+            self.obs_normalizer = MinMaxNormalizer.fit(obs)
         self.action_normalizer = MinMaxNormalizer.fit(action)
 
     def to_model_space(self, action: torch.Tensor) -> torch.Tensor:
@@ -77,17 +105,23 @@ class DiffusionPolicy(nn.Module):
             chunk = unscale_dims(chunk, d.dims, d.scale_factor)
         return snap(self.action_normalizer.unnormalize(chunk), d.dims)
 
-    def global_cond(self, obs: torch.Tensor) -> torch.Tensor:
-        """Flattened normalised observations of the newest To steps of a (B, >=To, O) history: (B, To*O)."""
+    def global_cond(self, obs: torch.Tensor, random_crop: bool = False,
+                    generator: torch.Generator | None = None) -> torch.Tensor:
+        """Conditioning from the newest To steps of a (B, >=To, O) history: (B, global_cond_dim). Low-dim policies:
+        the flattened normalised observations; image policies: each step's low-dim values and image features
+        (centre crop, or a random one for training). Computed once per prediction, so warm steps reuse it."""
         obs = obs[:, obs.shape[1] - self.n_obs_steps :].to(self.obs_normalizer.scale.dtype)
         if self.cfg.data.obs_index:
             obs = obs[..., list(self.cfg.data.obs_index)]
         nobs = self.obs_normalizer.normalize(obs)
+        if self.obs_encoder is not None:
+            nobs = self.obs_encoder(nobs.reshape(-1, nobs.shape[-1]), random_crop, generator)
         return nobs.reshape(obs.shape[0], -1)
 
-    def window_cond(self, window: torch.Tensor) -> torch.Tensor:
-        """Conditioning of a training window (B, T, O): its first To steps, as diffusion_policy trains."""
-        return self.global_cond(window[:, : self.n_obs_steps])
+    def window_cond(self, window: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Conditioning of a training window (B, T, O): its first To steps, as diffusion_policy trains (image
+        policies in training mode see random crops)."""
+        return self.global_cond(window[:, : self.n_obs_steps], random_crop=self.training, generator=generator)
 
     @property
     def method(self) -> str:
@@ -117,7 +151,7 @@ class DiffusionPolicy(nn.Module):
         if self.method == "cp":
             raise ValueError("a Consistency Policy student trains against its teacher: rtidp.train.consistency.CTMObjective")
         naction = self.to_model_space(action)
-        cond = self.window_cond(obs)
+        cond = self.window_cond(obs, generator)
         noise = torch.randn(naction.shape, generator=generator, dtype=naction.dtype)
         n_train = self.noise_scheduler.config.num_train_timesteps
         if self.method == "sdp":

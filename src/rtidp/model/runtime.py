@@ -62,7 +62,7 @@ def make_eps(
 def max_abs_diff(fn: EpsFn, policy: DiffusionPolicy, batch_sizes: Sequence[int], seed: int = 0) -> float:
     """Largest |fn - eager| over random inputs at each batch size, with a 0-d and a per-sample (B,) timestep."""
     g = torch.Generator().manual_seed(seed)
-    shape, c = sample_shape(policy), policy.n_obs_steps * policy.cfg.model.obs_dim
+    shape, c = sample_shape(policy), policy.global_cond_dim
     k = policy.cfg.noise.num_train_timesteps
     worst = 0.0
     with torch.inference_mode():
@@ -87,7 +87,7 @@ def graph_timestep(timestep: torch.Tensor | int, batch: int) -> torch.Tensor:
 
 def _example(policy: DiffusionPolicy, batch: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Zero inputs of batch `batch` to trace or export with."""
-    c = policy.n_obs_steps * policy.cfg.model.obs_dim
+    c = policy.global_cond_dim
     return torch.zeros((batch, *sample_shape(policy))), torch.zeros(batch), torch.zeros(batch, c)
 
 
@@ -204,7 +204,7 @@ class TimesTraced:
 
     def _example(self, batch: int, g: torch.Generator | None = None) -> tuple[torch.Tensor, ...]:
         T, A = sample_shape(self.policy)
-        c = self.policy.n_obs_steps * self.policy.cfg.model.obs_dim
+        c = self.policy.global_cond_dim
         k = self.policy.cfg.noise.num_train_timesteps
         x = torch.randn((batch, T, A), generator=g)
         cond = torch.rand((batch, c), generator=g) * 2 - 1

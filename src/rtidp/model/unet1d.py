@@ -190,13 +190,15 @@ class ConditionalUnet1D(nn.Module):
 
     @classmethod
     def from_config(cls, cfg: ModelConfig, n_obs_steps: int, time_cond: str = "step",
-                    horizon: int | None = None) -> "ConditionalUnet1D":
+                    horizon: int | None = None, cond_dim_per_step: int | None = None) -> "ConditionalUnet1D":
+        """The network of `cfg`; `cond_dim_per_step` (default obs_dim) is what each observed step contributes to the
+        global conditioning (an image policy's low-dim values + image features)."""
         inpaint = not cfg.obs_as_global_cond
         return cls(
             time_cond=time_cond,
             horizon=horizon,
             input_dim=cfg.action_dim + cfg.obs_dim if inpaint else cfg.action_dim,
-            global_cond_dim=0 if inpaint else cfg.obs_dim * n_obs_steps,
+            global_cond_dim=0 if inpaint else (cond_dim_per_step or cfg.obs_dim) * n_obs_steps,
             diffusion_step_embed_dim=cfg.diffusion_step_embed_dim,
             down_dims=tuple(cfg.down_dims),
             kernel_size=cfg.kernel_size,

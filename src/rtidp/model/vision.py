@@ -2,8 +2,9 @@
 
 `resnet18_gn` is Diffusion Policy's recipe (robomimic's VisualCore: a ResNet-18 trunk, BatchNorm replaced by GroupNorm
 with channels // 16 groups, spatial-softmax pooling to 32 keypoints, a linear layer to 64 features), on 84x84 crops
-of the 96x96 frames; `small_cnn` is a four-layer stand-in for CPU budgets. Both map (N, 3, H, W) in [0, 1] to
-(N, feature_dim). `scripts/image_encoder_timing.py` measures their training cost here.
+of the 96x96 frames; `small_cnn` is a four-layer stand-in for CPU budgets. Both map (N, 3, H, W) images to
+(N, feature_dim). `scripts/image_encoder_timing.py` measures their training cost here. `ObsEncoder` turns a policy's
+flat normalised observations (low-dim values, then the image in [-1, 1] as DP normalises it) into conditioning.
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from rtidp.config import VisionConfig
 
 
 def _gn(channels: int) -> nn.GroupNorm:
@@ -98,3 +101,28 @@ def center_crop(image: torch.Tensor, size: int) -> torch.Tensor:
     h, w = image.shape[-2:]
     t, l = (h - size) // 2, (w - size) // 2
     return image[..., t:t + size, l:l + size]
+
+
+def make_encoder(cfg: VisionConfig) -> ImageEncoder:
+    if cfg.encoder == "resnet18_gn":
+        return resnet18_gn(cfg.feature_dim)
+    if cfg.encoder == "small_cnn":
+        return small_cnn(cfg.feature_dim, cfg.width)
+    raise ValueError(f"unknown image encoder {cfg.encoder!r}")
+
+
+class ObsEncoder(nn.Module):
+    """Flat normalised observations (N, lowdim + C*H*W) -> (N, lowdim + feature_dim): the low-dim values as they
+    are, beside the features of the image's crop (random in training when a generator-driven crop is asked for,
+    centred otherwise, as DP's CropRandomizer)."""
+
+    def __init__(self, cfg: VisionConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = make_encoder(cfg)
+
+    def forward(self, nobs: torch.Tensor, random: bool = False, generator: torch.Generator | None = None) -> torch.Tensor:
+        c = self.cfg
+        low, img = nobs[:, : c.lowdim_dim], nobs[:, c.lowdim_dim :].reshape(-1, *c.image_shape)
+        img = random_crop(img, c.crop, generator) if random else center_crop(img, c.crop)
+        return torch.cat([low, self.encoder(img)], dim=-1)

@@ -100,12 +100,13 @@ class Trainer:
             if not cfg.cp.teacher:
                 raise ValueError("a Consistency Policy run needs its teacher: set cp.teacher to a DP policy file")
             self.loss = CTMObjective(self.policy, load_policy(cfg.cp.teacher))
+        self.nets = self.policy.networks()
         self.optimizer = torch.optim.AdamW(
-            self.policy.model.parameters(), lr=tc.lr, betas=tuple(tc.betas), eps=tc.eps, weight_decay=tc.weight_decay
+            self.parameters(), lr=tc.lr, betas=tuple(tc.betas), eps=tc.eps, weight_decay=tc.weight_decay
         )
         self.lr_scheduler = get_cosine_schedule_with_warmup(self.optimizer, tc.warmup_steps, tc.max_steps)
         self.ema = EMAModel(
-            self.policy.model.parameters(), decay=tc.ema_max_decay, use_ema_warmup=True, power=tc.ema_power
+            self.parameters(), decay=tc.ema_max_decay, use_ema_warmup=True, power=tc.ema_power
         )
         self.batch_gen = torch.Generator().manual_seed(tc.seed)
         self.step = 0
@@ -113,16 +114,23 @@ class Trainer:
         self.log: list[dict[str, float]] = []
 
     # ----- state -----
-    def ema_weights(self) -> dict[str, torch.Tensor]:
-        names = [n for n, _ in self.policy.model.named_parameters()]
-        weights = dict(zip(names, (p.detach().clone() for p in self.ema.shadow_params)))
-        for n, b in self.policy.model.named_buffers():
-            weights[n] = b
+    def parameters(self) -> list[torch.nn.Parameter]:
+        """Every trained parameter (network, then an image policy's encoder), in the optimiser's and EMA's order."""
+        return [p for net in self.nets.values() for p in net.parameters()]
+
+    def _named_parameters(self) -> list[tuple[str, str]]:
+        return [(g, n) for g, net in self.nets.items() for n, _ in net.named_parameters()]
+
+    def ema_weights(self) -> dict[str, dict[str, torch.Tensor]]:
+        """The EMA state of each network group (buffers as trained)."""
+        weights: dict[str, dict[str, torch.Tensor]] = {g: dict(net.named_buffers()) for g, net in self.nets.items()}
+        for (g, n), p in zip(self._named_parameters(), self.ema.shadow_params):
+            weights[g][n] = p.detach().clone()
         return weights
 
     def save(self, path: Path) -> None:
         tensors = policy_tensors(self.policy, self.ema_weights())
-        tensors.update({f"train_model/{k}": v for k, v in self.policy.model.state_dict().items()})
+        tensors.update(policy_tensors(self.policy, prefix="train_"))
         opt = self.optimizer.state_dict()
         for i, st in opt["state"].items():
             for k, v in st.items():
@@ -151,16 +159,18 @@ class Trainer:
         if meta.get("kind") != "train":
             raise CheckpointError(f"{path}: metadata field 'kind' is {meta.get('kind')!r}; --resume needs a training checkpoint")
         saved = PolicyConfig.from_dict(meta["config"])
-        if (saved.model, saved.noise, saved.data, saved.method) != (self.cfg.model, self.cfg.noise, self.cfg.data, self.cfg.method):
-            raise CheckpointError(f"{path}: metadata field 'config' (model/noise/data/method) differs from the run's config")
-        ema_policy = policy_from_tensors(path, tensors, meta, prefix="model")
-        raw = policy_from_tensors(path, tensors, meta, prefix="train_model")
-        self.policy.model.load_state_dict(raw.model.state_dict())
+        c = self.cfg
+        if (saved.model, saved.noise, saved.data, saved.method, saved.vision) != (c.model, c.noise, c.data, c.method, c.vision):
+            raise CheckpointError(f"{path}: metadata field 'config' (model/noise/data/method/vision) differs from the run's config")
+        ema_policy = policy_from_tensors(path, tensors, meta)
+        raw = policy_from_tensors(path, tensors, meta, prefix="train_")
+        for name, net in self.nets.items():
+            net.load_state_dict(raw.networks()[name].state_dict())
         self.policy.obs_normalizer.load_state_dict(raw.obs_normalizer.state_dict())
         self.policy.action_normalizer.load_state_dict(raw.action_normalizer.state_dict())
-        ema_state = dict(ema_policy.model.named_parameters())
-        for shadow, (name, _) in zip(self.ema.shadow_params, self.policy.model.named_parameters()):
-            shadow.copy_(ema_state[name].detach())
+        ema_nets = ema_policy.networks()
+        for shadow, (net_name, name) in zip(self.ema.shadow_params, self._named_parameters()):
+            shadow.copy_(dict(ema_nets[net_name].named_parameters())[name].detach())
         self.ema.optimization_step = int(meta["ema_optimization_step"])
         state: dict[int, dict[str, Any]] = {}
         for k, v in group(tensors, "optim").items():
@@ -190,7 +200,7 @@ class Trainer:
         loss.backward()
         self.optimizer.step()
         self.lr_scheduler.step()
-        self.ema.step(self.policy.model.parameters())
+        self.ema.step(self.parameters())
         self.step += 1
         return loss.item()
 
