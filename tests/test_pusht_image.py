@@ -167,7 +167,8 @@ def test_image_policy_closed_loop_in_the_simulator(tmp_path, one_thread):
     calls = []
     original = DiffusionPolicy.global_cond
     try:
-        DiffusionPolicy.global_cond = lambda self, *a, **k: calls.append(1) or original(self, *a, **k)  # type: ignore[method-assign]
+        DiffusionPolicy.global_cond = (  # type: ignore[method-assign]
+            lambda self, *a, **k: calls.append(torch.is_grad_enabled()) or original(self, *a, **k))
         s = evaluate(EvalConfig(checkpoint=str(path), sampler=SamplerSpec("rti", rti_steps=(2, 1, 0)), n_episodes=2, n_action_steps=1, batch=2,
                                 max_steps=6, workers=1, threads_per_worker=1, warmup_calls=1, backend="eager"),
                      progress=False)
@@ -176,6 +177,7 @@ def test_image_policy_closed_loop_in_the_simulator(tmp_path, one_thread):
     assert s.n_episodes == 2 and all(e["steps"] == 6 for e in s.episodes)
     assert s.nfe_histogram == {"100": 2, "3": 10}  # per episode: the full denoise, then five warm starts of 3 steps
     assert len(calls) == 6  # one conditioning per batched prediction, reused by its network calls
+    assert not any(calls)  # the encoder runs without recording a graph
 
 
 def test_bench_reports_the_encoder_share(one_thread):
@@ -196,3 +198,12 @@ def test_bench_reports_the_encoder_share(one_thread):
     table = format_markdown([{"name": "RTI", "checkpoint": "x", "latency": r, "speedup_vs_dp": None,
                               "score": {"n_action_steps": 1, "score_mean": 0.5, "score_std": 0.1, "success_rate": 0.2}}])
     assert "of which encoder ms (share)" in table and f"({r['encoder_share']:.0%})" in table
+
+
+def test_baseline_students_refuse_image_policies():
+    from rtidp.model.init_from import init_from_dp
+    from rtidp.model.policy import DiffusionPolicy
+
+    dp = DiffusionPolicy(image_config("unused.zarr"))
+    with pytest.raises(ValueError, match="low-dimensional policies only"):
+        init_from_dp(DiffusionPolicy(image_config("unused.zarr")), dp)

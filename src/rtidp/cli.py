@@ -450,7 +450,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     obs = observation_sample(policy)
     if args.down_dims:
         policy = resized_policy(policy, args.down_dims)
-    n_params = sum(p.numel() for p in policy.model.parameters())
+    n_params = policy.n_parameters()
     rows = []
     for backend in args.backend:
         rows += bench(policy, specs, batches=args.batch, backend=backend, n_calls=args.calls, warmup=args.warmup, obs=obs)

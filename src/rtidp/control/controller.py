@@ -307,7 +307,8 @@ class RTIController:
         everyone = bool(need.all())
         idx = torch.nonzero(need).flatten()
         win = window if everyone else window[idx]
-        cond = self.obs_to_cond(win)
+        with torch.no_grad():  # an image policy's encoder would otherwise record a graph at every prediction
+            cond = self.obs_to_cond(win)
         n = win.shape[0]
         shape = (n, self.horizon, self.action_dim)
         warm = torch.zeros(n, dtype=torch.bool, device=need.device)

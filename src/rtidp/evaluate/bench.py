@@ -56,7 +56,10 @@ def _observations(policy: DiffusionPolicy, obs: torch.Tensor | None, batch: int,
     if obs is not None:
         return obs[torch.arange(batch) % obs.shape[0]].to(torch.float32)
     g = torch.Generator().manual_seed(seed)
-    return torch.rand((batch, policy.n_obs_steps, policy.cfg.model.obs_dim), generator=g) * 512
+    obs = torch.rand((batch, policy.n_obs_steps, policy.cfg.model.obs_dim), generator=g)
+    low = policy.cfg.vision.lowdim_dim if policy.cfg.vision.encoder else obs.shape[-1]  # pixels stay in [0, 1]
+    obs[..., :low] *= 512
+    return obs
 
 
 def _forward_ms(policy: DiffusionPolicy, eps: EpsFn, obs: torch.Tensor, n_calls: int, warmup: int, seed: int) -> list[float]:

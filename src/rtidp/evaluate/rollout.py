@@ -27,6 +27,7 @@ from rtidp.evaluate.results import EpisodeGroup, EpisodeResult, EvalSummary
 from rtidp.interop import load_policy_any
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.sampling.factory import SamplerSpec
+from rtidp.tasks import PUSHT_TASKS
 
 
 @dataclass
@@ -191,14 +192,14 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> EvalSummary:
 
     if policy.cfg.task not in available_tasks():
         raise ValueError(f"no simulator for the policy's task {policy.cfg.task!r}; available: {available_tasks()}")
-    if cfg.start != "dp" and policy.cfg.task != "pusht_state":
+    if cfg.start != "dp" and policy.cfg.task not in PUSHT_TASKS:
         raise ValueError(f"--start {cfg.start} applies to Push-T only; {policy.cfg.task} has one kind of start state")
     if cfg.max_steps is None:
         cfg = dataclasses.replace(cfg, max_steps=default_max_steps(policy.cfg.task))
     if cfg.n_action_steps is None:
         cfg = dataclasses.replace(cfg, n_action_steps=cfg.sampler.default_n_action_steps(policy.cfg.data.n_action_steps))
-    if cfg.video_dir and policy.cfg.task != "pusht_state":
-        raise ValueError(f"videos are only recorded for pusht_state; {policy.cfg.task} runs without a renderer")
+    if cfg.video_dir and policy.cfg.task not in PUSHT_TASKS:
+        raise ValueError(f"videos are only recorded for Push-T; {policy.cfg.task} runs without a renderer")
     seeds = cfg.seeds()
     groups = [seeds[i : i + cfg.batch] for i in range(0, len(seeds), cfg.batch)]
     results: list[EpisodeGroup] = []

@@ -18,6 +18,9 @@ def dp_weights_for(student: DiffusionPolicy, dp: DiffusionPolicy) -> dict[str, t
     src = dp.model.state_dict()
     if dp.method != "dp":
         raise ValueError(f"networks start from a DP checkpoint, got method {dp.method!r}")
+    if student.cfg.vision.encoder or dp.cfg.vision.encoder:
+        raise ValueError("starting an SDP/CP network from a DP is built for low-dimensional policies only (an image "
+                         "policy's encoder is not carried over)")
     if (dp.cfg.model, dp.cfg.noise) != (student.cfg.model, student.cfg.noise):
         raise ValueError("the DP checkpoint's model or noise config differs from the new policy's")
     method = student.method

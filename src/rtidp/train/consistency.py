@@ -33,6 +33,8 @@ class CTMObjective:
     def __init__(self, policy: DiffusionPolicy, teacher: DiffusionPolicy) -> None:
         if policy.method != "cp" or teacher.method != "dp":
             raise ValueError(f"CTM distils a DP teacher into a CP student, got {teacher.method} -> {policy.method}")
+        if policy.cfg.vision.encoder or teacher.cfg.vision.encoder:
+            raise ValueError("Consistency Policy distillation is built for low-dimensional policies only")
         if teacher.cfg.noise != policy.cfg.noise or teacher.horizon != policy.horizon:
             raise ValueError("the student must share the teacher's noise schedule and horizon")
         for name in ("obs_normalizer", "action_normalizer"):
