@@ -2,7 +2,9 @@
 # Regenerate one robosuite task end to end: scripted demos -> raw and gripper/10 policies -> automatic K'
 # for each -> the DP / DDIM / RTI-clip / RTI-scale comparison. Each stage is skipped when its output exists
 # (delete it to redo); training resumes from runs/<name>/latest.safetensors if a run was interrupted.
-# Usage: bash scripts/robomimic_pipeline.sh lift|can|square
+# Usage: bash scripts/robomimic_pipeline.sh lift|can|square [robomimic_compare.py options...]
+# Square as run for issue 15 (2-core budget; the search was stopped, see README):
+#   bash scripts/robomimic_pipeline.sh square --search-episodes 25 --ks 1,3,6,12 --default-row --skip-rows dp-scaled,ddim
 set -euo pipefail
 cd "$(dirname "$0")/.."
 task=${1:?usage: robomimic_pipeline.sh lift|can|square}
@@ -26,4 +28,4 @@ done
   --out "$out/rti_steps_clip.json" | tee "$out/tune_k_clip.txt"
 [ -f "$out/rti_steps_scale.json" ] || rtidp tune-k --checkpoint "checkpoints/${task}_scale.safetensors" \
   --out "$out/rti_steps_scale.json" | tee "$out/tune_k_scale.txt"
-python scripts/robomimic_compare.py --task "$task" --out "$out" 2>&1 | grep --line-buffered -v "^\[robosuite" | tee "$out/compare.log"
+python scripts/robomimic_compare.py --task "$task" --out "$out" "${@:2}" 2>&1 | grep --line-buffered -v "^\[robosuite" | tee "$out/compare.log"
