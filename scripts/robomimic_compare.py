@@ -24,6 +24,7 @@ from rtidp.evaluate.compare import RTI_CLIP_FACTOR, Row, compare, format_markdow
 from rtidp.evaluate.search import (DEFAULT_KS, Evaluation, SearchSettings, cached_candidates, dp_reference,
                                    lists_from_ks, search_steps)
 from rtidp.sampling.factory import RTI_DEFAULT, SamplerSpec
+from rtidp.tasks import TASKS
 from rtidp.theory.tune import load_steps
 
 CLIP_FACTOR = RTI_CLIP_FACTOR  # 10
@@ -83,7 +84,7 @@ def search_markdown(search_out: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--task", required=True, choices=["lift", "can", "square"])
+    ap.add_argument("--task", required=True, choices=[t.removesuffix("_lowdim") for t in TASKS])
     ap.add_argument("--raw", help="policy trained on raw gripper actions (default checkpoints/<task>.safetensors)")
     ap.add_argument("--scaled", help="policy trained with gripper/10 (default checkpoints/<task>_scale.safetensors)")
     ap.add_argument("--episodes", type=int, default=50)

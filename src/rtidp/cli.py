@@ -509,6 +509,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from rtidp.deploy import CONTROLLER_BACKENDS, DEFAULT_BACKEND
+    from rtidp.tasks import TASKS as ROBOSUITE_TASKS
 
     p = argparse.ArgumentParser(prog="rtidp", description="Real-Time Iteration for Diffusion Policy")
     sub = p.add_subparsers(dest="command", required=True)
@@ -550,7 +551,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.set_defaults(func=cmd_import)
 
     d = sub.add_parser("demos", help="scripted-expert demonstrations in robosuite, written as robomimic hdf5")
-    d.add_argument("task", choices=["lift_lowdim", "can_lowdim", "square_lowdim"])
+    d.add_argument("task", choices=sorted(ROBOSUITE_TASKS))
     d.add_argument("--episodes", type=int, default=200, help="successful demonstrations to keep")
     d.add_argument("--out", required=True, help="output .hdf5 file")
     d.add_argument("--workers", type=int, default=2)

@@ -11,7 +11,7 @@ from rtidp.config import PolicyConfig
 from rtidp.data.replay import DatasetError, ReplayBuffer, pusht_image_obs, pusht_lowdim_obs
 from rtidp.data.robomimic_hdf5 import LowdimDemos, read_lowdim
 from rtidp.data.windows import downsample_mask, val_mask, window_indices
-from rtidp.tasks import OBS_KEYS, TASKS as ROBOMIMIC_TASKS
+from rtidp.tasks import OBS_KEYS, PUSHT_TASKS, TASKS as ROBOMIMIC_TASKS
 
 
 @dataclass
@@ -37,7 +37,7 @@ def load_task_arrays(cfg: PolicyConfig) -> tuple[ReplayBuffer | LowdimDemos, np.
     pusht_state reads Diffusion Policy's zarr replay buffer; the robosuite tasks read a robomimic hdf5 file
     (ours from `rtidp demos`, or a real robomimic low_dim.hdf5) with DP's low-dim observation keys.
     """
-    if cfg.task in ("pusht_state", "pusht_image"):
+    if cfg.task in PUSHT_TASKS:
         buffer: ReplayBuffer | LowdimDemos = ReplayBuffer(cfg.data.resolved_path())
         obs = (pusht_lowdim_obs if cfg.task == "pusht_state" else pusht_image_obs)(buffer)  # type: ignore[arg-type]
         action = buffer.get("action").astype(np.float32)  # type: ignore[union-attr]
@@ -47,7 +47,7 @@ def load_task_arrays(cfg: PolicyConfig) -> tuple[ReplayBuffer | LowdimDemos, np.
         buffer = read_lowdim(cfg.data.resolved_path(), OBS_KEYS)
         obs, action = buffer.obs, buffer.action
     else:
-        raise DatasetError(f"unknown task {cfg.task!r}; available: {['pusht_state', 'pusht_image', *ROBOMIMIC_TASKS]}")
+        raise DatasetError(f"unknown task {cfg.task!r}; available: {[*PUSHT_TASKS, *ROBOMIMIC_TASKS]}")
     for name, arr, dim in (("obs", obs, cfg.model.obs_dim), ("action", action, cfg.model.action_dim)):
         if arr.shape[-1] != dim:
             raise DatasetError(f"{buffer.path}: {name} has {arr.shape[-1]} dims, config model.{name}_dim is {dim}")

@@ -7,6 +7,8 @@ from pathlib import Path
 import numpy as np
 import zarr
 
+from rtidp.data.images import flat_image_obs
+
 
 class DatasetError(ValueError):
     """A dataset file is missing or does not have the expected layout."""
@@ -85,8 +87,6 @@ def pusht_lowdim_obs(buffer: ReplayBuffer) -> np.ndarray:
 
 def pusht_image_obs(buffer: ReplayBuffer) -> np.ndarray:
     """Diffusion Policy's `pusht_image` observation, flat: agent position (2), then the frame (3, 96, 96) in [0, 1]."""
-    from rtidp.data.images import flat_image_obs
-
     img = buffer.get("img")
     state = buffer.get("state")
     return flat_image_obs(img, state[:, :2])

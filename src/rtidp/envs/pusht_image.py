@@ -14,17 +14,16 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from rtidp.data.images import IMAGE_SIZE, dataset_image
+from rtidp.data.images import FLAT_OBS_DIM, IMAGE_SIZE, dataset_image
 from rtidp.envs.pusht import WORKSPACE, PushTKeypointsEnv, StartMode
 
 
 class FlatPushTImageEnv(gym.ObservationWrapper):
-    """PushTImageEnv with the flat observation the policies take (flat_image_obs of one frame)."""
+    """PushTImageEnv with the flat observation the policies take (rtidp.data.images.flat_image_obs's layout)."""
 
     def __init__(self, env: "PushTImageEnv") -> None:
         super().__init__(env)
-        dim = 2 + 3 * IMAGE_SIZE * IMAGE_SIZE
-        self.observation_space = spaces.Box(0.0, WORKSPACE, shape=(dim,), dtype=np.float32)
+        self.observation_space = spaces.Box(0.0, WORKSPACE, shape=(FLAT_OBS_DIM,), dtype=np.float32)
 
     def observation(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         return np.concatenate([observation["agent_pos"], observation["image"].reshape(-1)]).astype(np.float32)

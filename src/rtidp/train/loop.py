@@ -168,9 +168,9 @@ class Trainer:
             net.load_state_dict(raw.networks()[name].state_dict())
         self.policy.obs_normalizer.load_state_dict(raw.obs_normalizer.state_dict())
         self.policy.action_normalizer.load_state_dict(raw.action_normalizer.state_dict())
-        ema_nets = ema_policy.networks()
-        for shadow, (net_name, name) in zip(self.ema.shadow_params, self._named_parameters()):
-            shadow.copy_(dict(ema_nets[net_name].named_parameters())[name].detach())
+        ema_state = {(g, n): p for g, net in ema_policy.networks().items() for n, p in net.named_parameters()}
+        for shadow, key in zip(self.ema.shadow_params, self._named_parameters()):
+            shadow.copy_(ema_state[key].detach())
         self.ema.optimization_step = int(meta["ema_optimization_step"])
         state: dict[int, dict[str, Any]] = {}
         for k, v in group(tensors, "optim").items():
