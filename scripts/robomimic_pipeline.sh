@@ -3,7 +3,7 @@
 # for each -> the DP / DDIM / RTI-clip / RTI-scale comparison. Each stage is skipped when its output exists
 # (delete it to redo); training resumes from runs/<name>/latest.safetensors if a run was interrupted.
 # Usage: bash scripts/robomimic_pipeline.sh lift|can|square [robomimic_compare.py options...]
-# Square as run for issue 15 (2-core budget; the search was stopped, see README):
+# Square as run for issue 15 (2-core budget: 25 search episodes, four K' candidates, no DDIM or scaled-DP rows):
 #   bash scripts/robomimic_pipeline.sh square --search-episodes 25 --ks 1,3,6,12 --default-row --skip-rows dp-scaled,ddim
 set -euo pipefail
 cd "$(dirname "$0")/.."

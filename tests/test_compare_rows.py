@@ -35,6 +35,15 @@ def test_rows_file_round_trip(tmp_path):
     assert rows_from_json(full) == ROWS
 
 
+@pytest.mark.parametrize("path", sorted(SWEEP.parent.glob("*.json")), ids=lambda p: p.name)
+def test_bundled_rows_files_load_and_name_bundled_checkpoints(path):
+    rows = load_rows(path)
+    assert rows and len({r.name for r in rows}) == len(rows)
+    root = Path(__file__).parents[1]
+    for r in rows:
+        assert r.checkpoint is None or (root / r.checkpoint).is_file(), (r.name, r.checkpoint)
+
+
 def test_sweep_config_holds_the_rti_sweep_variants():
     rows = load_rows(SWEEP)
     assert len(rows) == 13 and len({r.name for r in rows}) == 13

@@ -110,6 +110,19 @@ def test_image_dataset_layout_and_normalisation(tmp_path, pusht_zarr):
     assert n[:, :2].min() == pytest.approx(-1, abs=1e-5) and n[:, :2].max() == pytest.approx(1, abs=1e-5)
 
 
+def test_observation_sample_reads_only_the_sampled_frames(tmp_path, pusht_zarr):
+    """The latency sample equals the full dataset's windows (same seed), without decoding every frame."""
+    from rtidp.data.dataset import build_dataset, sample_observations
+
+    cfg = image_config(str(_small_image_zarr(pusht_zarr, tmp_path / "small.zarr")))
+    data = build_dataset(cfg)
+    idx = torch.randint(len(data.train_windows), (6,), generator=torch.Generator().manual_seed(3))
+    want = data.batch(data.train_windows, idx)[0]
+    got = sample_observations(cfg, 6, seed=3)
+    assert got.shape == (6, 2, 2 + 3 * 96 * 96) and torch.equal(got, want)
+    assert not torch.equal(got, sample_observations(cfg, 6, seed=4))
+
+
 def test_image_policy_trains_its_encoder_and_round_trips(tmp_path, pusht_zarr, one_thread):
     from rtidp.model.checkpoint import load_policy
     from rtidp.train.loop import Trainer

@@ -62,20 +62,47 @@ def load_task_arrays(cfg: PolicyConfig) -> tuple[ReplayBuffer | LowdimDemos, np.
     return buffer, obs, action
 
 
-def build_dataset(cfg: PolicyConfig) -> WindowDataset:
-    buffer, obs, action = load_task_arrays(cfg)
+def split_windows(cfg: PolicyConfig, episode_ends: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Train and validation window indices (n, horizon) of a buffer, and the episode count of each split."""
     d = cfg.data
-    val = val_mask(buffer.n_episodes, d.val_ratio, d.split_seed)
+    val = val_mask(len(episode_ends), d.val_ratio, d.split_seed)
     train = downsample_mask(~val, d.max_train_episodes, d.split_seed)
     pad_before, pad_after = d.n_obs_steps - 1, d.n_action_steps - 1
-    tw = window_indices(buffer.episode_ends, d.horizon, pad_before, pad_after, train)
-    vw = window_indices(buffer.episode_ends, d.horizon, pad_before, pad_after, val)
+    tw = window_indices(episode_ends, d.horizon, pad_before, pad_after, train)
+    vw = window_indices(episode_ends, d.horizon, pad_before, pad_after, val)
+    return tw, vw, int(train.sum()), int(val.sum())
+
+
+def build_dataset(cfg: PolicyConfig) -> WindowDataset:
+    buffer, obs, action = load_task_arrays(cfg)
+    tw, vw, n_train, n_val = split_windows(cfg, buffer.episode_ends)
     return WindowDataset(
         obs=torch.from_numpy(obs),
         action=torch.from_numpy(action),
         train_windows=torch.from_numpy(tw),
         val_windows=torch.from_numpy(vw),
-        n_train_episodes=int(train.sum()),
-        n_val_episodes=int(val.sum()),
-        obs_steps=d.n_obs_steps if cfg.vision.encoder else None,
+        n_train_episodes=n_train,
+        n_val_episodes=n_val,
+        obs_steps=cfg.data.n_obs_steps if cfg.vision.encoder else None,
     )
+
+
+def sample_observations(cfg: PolicyConfig, n: int, seed: int = 0) -> torch.Tensor:
+    """n real (n, To, obs_dim) observation histories from random training windows (latency timing, probes).
+
+    The same windows as `build_dataset(cfg).batch(train_windows, idx)` would give; Push-T image reads only the
+    frames those windows use instead of decoding and converting the whole 2.8 GB image array."""
+    to = cfg.data.n_obs_steps
+    if cfg.task != "pusht_image":
+        data = build_dataset(cfg)
+        idx = torch.randint(len(data.train_windows), (n,), generator=torch.Generator().manual_seed(seed))
+        return data.batch(data.train_windows, idx)[0][:, :to]
+    buffer = ReplayBuffer(cfg.data.resolved_path())
+    tw = split_windows(cfg, buffer.episode_ends)[0]
+    idx = torch.randint(len(tw), (n,), generator=torch.Generator().manual_seed(seed))
+    rows = tw[idx.numpy()][:, :to]
+    unique, inverse = np.unique(rows, return_inverse=True)
+    obs = pusht_image_obs(buffer, unique)
+    if obs.shape[-1] != cfg.model.obs_dim:
+        raise DatasetError(f"{buffer.path}: obs has {obs.shape[-1]} dims, config model.obs_dim is {cfg.model.obs_dim}")
+    return torch.from_numpy(obs[inverse.reshape(rows.shape)])

@@ -57,8 +57,9 @@ class ReplayBuffer:
     def keys(self) -> list[str]:
         return sorted(self.root["data"].array_keys())
 
-    def get(self, key: str) -> np.ndarray:
-        """The whole array `data/<key>` in memory; a missing or unreadable chunk is an error, never zeros."""
+    def get(self, key: str, rows: np.ndarray | None = None) -> np.ndarray:
+        """The array `data/<key>` in memory (only the given step `rows` when set: a sample of a large image array
+        without decoding all of it); a missing or unreadable chunk is an error, never zeros."""
         if key not in self.root["data"]:
             raise DatasetError(f"{self.path}: missing array 'data/{key}' (has {self.keys()})")
         arr = self.root["data"][key]
@@ -67,7 +68,7 @@ class ReplayBuffer:
             raise DatasetError(f"{self.path}: 'data/{key}' has {want - have} of its {want} chunks missing on disk "
                                "(zarr would read them as zeros); re-copy the dataset")
         try:
-            return np.asarray(arr[:])
+            return np.asarray(arr[:] if rows is None else arr.get_orthogonal_selection((np.asarray(rows),)))
         except Exception as e:  # numcodecs/blosc raise several types for a damaged chunk
             raise DatasetError(f"{self.path}: cannot decode 'data/{key}' (a corrupt chunk?): {type(e).__name__}: {e}") from e
 
@@ -85,8 +86,9 @@ def pusht_lowdim_obs(buffer: ReplayBuffer) -> np.ndarray:
     return np.concatenate([keypoint.reshape(len(keypoint), -1), state[:, :2]], axis=-1).astype(np.float32)
 
 
-def pusht_image_obs(buffer: ReplayBuffer) -> np.ndarray:
-    """Diffusion Policy's `pusht_image` observation, flat: agent position (2), then the frame (3, 96, 96) in [0, 1]."""
-    img = buffer.get("img")
-    state = buffer.get("state")
+def pusht_image_obs(buffer: ReplayBuffer, rows: np.ndarray | None = None) -> np.ndarray:
+    """Diffusion Policy's `pusht_image` observation, flat: agent position (2), then the frame (3, 96, 96) in [0, 1];
+    `rows`: only those steps (sorted, unique)."""
+    img = buffer.get("img", rows)
+    state = buffer.get("state", rows)
     return flat_image_obs(img, state[:, :2])

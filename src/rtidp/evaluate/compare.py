@@ -203,12 +203,9 @@ def load_rows(path: str | Path) -> list[Row]:
 
 def observation_sample(policy: Any, n: int = 256, seed: int = 0) -> torch.Tensor:
     """Real (n, To, obs_dim) observation histories from the policy's dataset, for latency timing."""
-    from rtidp.data.dataset import build_dataset
+    from rtidp.data.dataset import sample_observations
 
-    data = build_dataset(policy.cfg)
-    idx = torch.randint(len(data.train_windows), (n,), generator=torch.Generator().manual_seed(seed))
-    obs, _ = data.batch(data.train_windows, idx)
-    return obs[:, : policy.n_obs_steps]
+    return sample_observations(policy.cfg, n, seed)[:, : policy.n_obs_steps]
 
 
 def compare(
