@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -31,6 +32,15 @@ class WindowDataset:
         return self.obs[rows[:, : self.obs_steps]], self.action[rows]
 
 
+def check_array(cfg: PolicyConfig, path: str | Path, name: str, arr: np.ndarray) -> None:
+    """`name` ("obs" or "action") read from `path` must have the model's width and hold only finite values."""
+    dim = getattr(cfg.model, f"{name}_dim")
+    if arr.shape[-1] != dim:
+        raise DatasetError(f"{path}: {name} has {arr.shape[-1]} dims, config model.{name}_dim is {dim}")
+    if not np.isfinite(arr).all():
+        raise DatasetError(f"{path}: {name} contains NaN or inf")
+
+
 def load_task_arrays(cfg: PolicyConfig) -> tuple[ReplayBuffer | LowdimDemos, np.ndarray, np.ndarray]:
     """Observation and action arrays of the configured task, checked against the model's dimensions.
 
@@ -48,11 +58,8 @@ def load_task_arrays(cfg: PolicyConfig) -> tuple[ReplayBuffer | LowdimDemos, np.
         obs, action = buffer.obs, buffer.action
     else:
         raise DatasetError(f"unknown task {cfg.task!r}; available: {[*PUSHT_TASKS, *ROBOMIMIC_TASKS]}")
-    for name, arr, dim in (("obs", obs, cfg.model.obs_dim), ("action", action, cfg.model.action_dim)):
-        if arr.shape[-1] != dim:
-            raise DatasetError(f"{buffer.path}: {name} has {arr.shape[-1]} dims, config model.{name}_dim is {dim}")
-        if not np.isfinite(arr).all():
-            raise DatasetError(f"{buffer.path}: {name} contains NaN or inf")
+    for name, arr in (("obs", obs), ("action", action)):
+        check_array(cfg, buffer.path, name, arr)
     for d in cfg.discrete.dims:
         if not 0 <= d < action.shape[-1]:
             raise DatasetError(f"config discrete.dims has {d}, but actions have {action.shape[-1]} dims")
@@ -103,6 +110,5 @@ def sample_observations(cfg: PolicyConfig, n: int, seed: int = 0) -> torch.Tenso
     rows = tw[idx.numpy()][:, :to]
     unique, inverse = np.unique(rows, return_inverse=True)
     obs = pusht_image_obs(buffer, unique)
-    if obs.shape[-1] != cfg.model.obs_dim:
-        raise DatasetError(f"{buffer.path}: obs has {obs.shape[-1]} dims, config model.obs_dim is {cfg.model.obs_dim}")
+    check_array(cfg, buffer.path, "obs", obs)
     return torch.from_numpy(obs[inverse.reshape(rows.shape)])

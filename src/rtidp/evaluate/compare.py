@@ -205,7 +205,7 @@ def observation_sample(policy: Any, n: int = 256, seed: int = 0) -> torch.Tensor
     """Real (n, To, obs_dim) observation histories from the policy's dataset, for latency timing."""
     from rtidp.data.dataset import sample_observations
 
-    return sample_observations(policy.cfg, n, seed)[:, : policy.n_obs_steps]
+    return sample_observations(policy.cfg, n, seed)  # (n, To, obs_dim): To is the policy's n_obs_steps
 
 
 def compare(
