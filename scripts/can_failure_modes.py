@@ -13,7 +13,20 @@ import argparse
 import json
 from pathlib import Path
 
-from rtidp.evaluate.diagnostics import HEADER, DiagnosticSettings, diagnose, seed_groups, summarise
+from rtidp.evaluate.diagnostics import DiagnosticSettings, diagnose, seed_groups, summarise
+
+HEADER = """# Can: how episodes fail
+
+Written by `python scripts/can_failure_modes.py --summarise results/robomimic_can/failure_modes` from the run JSONs
+beside this file (each made by the same script; its arguments are stored in the JSON). Machine: x86_64 CPU, 2 cores.
+Seeds 300000.. are used by neither the step-list search (200000..) nor the results table (100000..).
+Categories: see the script's docstring; "in-bin" episodes end with the can in its bin but the gripper still at it
+(robosuite's success check needs it gone). "not split": runs made before in-bin and elsewhere were told apart.
+A flip is a sign change of the executed gripper command. Runs that name runs/can{,_scale}/policy.safetensors used
+files byte-identical to checkpoints/can{,_scale}.safetensors.
+
+"""
+
 
 
 def main() -> None:
@@ -32,7 +45,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
-    from rtidp.cli import set_checkout_defaults
+    from rtidp.checkout import set_checkout_defaults
 
     set_checkout_defaults()
     if args.summarise:

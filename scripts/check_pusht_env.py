@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtidp.cli import set_checkout_defaults
+from rtidp.checkout import set_checkout_defaults
 from rtidp.config import default_pusht_zarr
 from rtidp.data.replay import ReplayBuffer
 from rtidp.envs import PushTKeypointsEnv, body_keypoints, world_keypoints

@@ -12,7 +12,7 @@ import warnings
 
 import numpy as np
 
-from rtidp.cli import set_checkout_defaults
+from rtidp.checkout import set_checkout_defaults
 from rtidp.config import default_pusht_zarr
 from rtidp.data.replay import ReplayBuffer
 from rtidp.envs.pusht_image import PushTImageEnv

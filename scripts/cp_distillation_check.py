@@ -11,7 +11,7 @@ import json
 
 import torch
 
-from rtidp.cli import set_checkout_defaults
+from rtidp.checkout import set_checkout_defaults
 from rtidp.data.dataset import build_dataset
 from rtidp.model.checkpoint import load_policy
 from rtidp.sampling.consistency import CLEAN, ConsistencySampler, Levels, ctm_g

@@ -24,12 +24,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from rtidp.cli import set_checkout_defaults
+from rtidp.checkout import set_checkout_defaults
 from rtidp.control.controller import RTIController
 from rtidp.control.realtime import RealTimeExecutor, RealTimeLog
 from rtidp.envs.registry import default_max_steps, make_env
 from rtidp.interop import load_policy_any
-from rtidp.sampling.factory import RTI_CLOSED, RTI_DEFAULT, SamplerSpec
+from rtidp.sampling.factory import SamplerSpec
 
 
 def _hog(stop) -> None:  # type: ignore[no-untyped-def]
@@ -92,7 +92,7 @@ def main() -> None:
     ap.add_argument("--dp-loads", default="none", help="loads DP runs under (its predictions miss every deadline anyway)")
     ap.add_argument("--sleep-ms", type=float, default=80.0, help="the 'sleep' load: added to every prediction")
     ap.add_argument("--samplers", default="rti,closed,dp",
-                    help="rti (rtidp's default: chunked warm start), closed (RTI_CLOSED, one action per prediction), dp (DDPM-100)")
+                    help="rti (rtidp's default: chunked warm start), closed (SamplerSpec.closed_loop(), one action per prediction), dp (DDPM-100)")
     ap.add_argument("--backend", default="graph")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default="results/realtime")
@@ -100,7 +100,7 @@ def main() -> None:
     set_checkout_defaults()
     torch.set_num_threads(args.threads)
     policy = load_policy_any(args.checkpoint)
-    specs = {"rti": RTI_DEFAULT, "closed": RTI_CLOSED, "dp": SamplerSpec("ddpm")}
+    specs = {"rti": SamplerSpec.default(), "closed": SamplerSpec.closed_loop(), "dp": SamplerSpec("ddpm")}
     rows = []
     for name in args.samplers.split(","):
         for load in (args.loads.split(",") if name != "dp" else args.dp_loads.split(",")):

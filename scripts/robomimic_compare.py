@@ -20,14 +20,14 @@ import platform
 import time
 from pathlib import Path
 
-from rtidp.evaluate.compare import RTI_CLIP_FACTOR, Row, compare, format_markdown, write_outputs
+from rtidp.evaluate.compare import Row, compare, format_markdown, write_outputs
 from rtidp.evaluate.search import (DEFAULT_KS, Evaluation, SearchSettings, cached_candidates, dp_reference,
                                    lists_from_ks, search_steps)
-from rtidp.sampling.factory import RTI_DEFAULT, SamplerSpec
+from rtidp.sampling.factory import STUDY_CLIP_FACTOR, SamplerSpec
 from rtidp.tasks import TASKS
-from rtidp.theory.tune import load_steps
+from rtidp.sampling.specfile import load_steps
 
-CLIP_FACTOR = RTI_CLIP_FACTOR  # 10
+CLIP_FACTOR = STUDY_CLIP_FACTOR  # 10
 
 
 def tried_row(ev: Evaluation, auto: list[int] | None) -> dict:
@@ -101,11 +101,11 @@ def main() -> None:
     ap.add_argument("--skip-rows", default="", help="comma-separated row kinds to leave out: dp-scaled, ddim-scale, ddim (every DDIM row)")
     ap.add_argument("--search-episodes", type=int, help="episodes per search evaluation (default: --episodes)")
     ap.add_argument("--default-row", action="store_true",
-                    help="also compare rtidp's default warm start (RTI_DEFAULT with the clip guess) on the raw policy")
+                    help="also compare rtidp's default warm start (SamplerSpec.default() with the clip guess) on the raw policy")
     ap.add_argument("--search-only", action="store_true", help="stop after the search (search.{json,md}); no comparison")
     ap.add_argument("--no-cache", action="store_true", help="re-run search evaluations recorded in runs/eval_cache/<task>.jsonl")
     args = ap.parse_args()
-    from rtidp.cli import set_checkout_defaults
+    from rtidp.checkout import set_checkout_defaults
 
     set_checkout_defaults()
     args.search_episodes = args.search_episodes or args.episodes
@@ -146,7 +146,7 @@ def main() -> None:
         return
 
     c, s = clip["chosen"], scale["chosen"]
-    rows = [Row("DP (DDPM-100, 8 actions)", SamplerSpec("ddpm"), 8, raw)]
+    rows = [Row("DP (DDPM-100, 8 actions)", SamplerSpec("ddpm"), 8, raw, reference=True)]
     if "dp-scaled" not in args.skip:
         rows.append(Row("DP (DDPM-100, 8 actions), scaled policy", SamplerSpec("ddpm"), 8, scaled))
     # DDIM with each RTI step count; scale's may be left out when it differs from clip's
@@ -154,11 +154,11 @@ def main() -> None:
     ddim_lens = [] if "ddim" in args.skip else ddim_lens
     rows += [Row(f"DDIM-{n} cold, 1 action", SamplerSpec("ddim", n), 1, raw) for n in ddim_lens]
     rows += [
-        Row(f"RTI-clip {c}", SamplerSpec("rti", rti_steps=tuple(c), clip_factor=CLIP_FACTOR), 1, raw),
-        Row(f"RTI-scale {s}", SamplerSpec("rti", rti_steps=tuple(s)), 1, scaled),
+        Row(f"RTI-clip {c}", dataclasses.replace(SamplerSpec.paper(), rti_steps=tuple(c), clip_factor=CLIP_FACTOR), 1, raw),
+        Row(f"RTI-scale {s}", dataclasses.replace(SamplerSpec.paper(), rti_steps=tuple(s)), 1, scaled),
     ]
     if args.default_row:
-        d = dataclasses.replace(RTI_DEFAULT, clip_factor=CLIP_FACTOR)
+        d = dataclasses.replace(SamplerSpec.default(), clip_factor=CLIP_FACTOR)
         rows.append(Row(f"RTI-clip default {list(d.rti_steps)} renoise, 8 actions", d, 8, raw))
     results = compare(raw, rows, args.episodes, args.seed_start, args.workers, args.latency_calls,
                       max_steps=args.max_steps)

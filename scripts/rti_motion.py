@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from rtidp.cli import set_checkout_defaults
+from rtidp.checkout import set_checkout_defaults
 from rtidp.control.controller import RTIController
 from rtidp.envs.registry import default_max_steps
 from rtidp.evaluate.compare import load_rows

@@ -22,7 +22,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default="results/pusht_score_vs_steps")
     args = ap.parse_args()
-    from rtidp.cli import set_checkout_defaults
+    from rtidp.checkout import set_checkout_defaults
 
     set_checkout_defaults()
     run = Path(args.run)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from rtidp.cli import set_checkout_defaults
+from rtidp.checkout import set_checkout_defaults
 from rtidp.config import DataConfig, ModelConfig, PolicyConfig, TrainConfig, default_pusht_zarr
 
 set_checkout_defaults()  # the shared Push-T zarr beside the checkout, as the `rtidp` command finds it
@@ -57,9 +57,16 @@ def synthetic_dataset(n_episodes: int = 6, length: int = 40, seed: int = 0) -> W
 
 @pytest.fixture
 def pusht_zarr():
+    """The Push-T demonstrations. Missing: the test is skipped with where to get them, except in CI (CI=true),
+    which has shared/ and must run every test."""
+    from rtidp.data.pusht_download import HOW
+
     path = default_pusht_zarr()
     if not path.exists():
-        pytest.fail(f"shared Push-T dataset not found at {path} (set RTIDP_PUSHT_ZARR)")
+        msg = f"Push-T dataset not found at {path}: {HOW}"
+        if os.environ.get("CI") == "true":
+            pytest.fail(msg)
+        pytest.skip(msg)
     return path
 
 

@@ -6,6 +6,8 @@ status and the message, API cases the exception and its text.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import hashlib
 import json
 import multiprocessing as mp
@@ -273,7 +275,7 @@ def test_sampler_specs_validate_and_compare_without_dp_row():
     with pytest.raises(ValueError, match="unknown sampler"):
         SamplerSpec("ddpn")
     with pytest.raises(ValueError, match="guess"):
-        SamplerSpec("rti", guess="noisy")
+        replace(SamplerSpec.paper(), guess="noisy")
     lat = {"nfe": 3.0, "pred_ms_median": 20.0, "pred_ms_p90": 25.0}
     score = {"n_action_steps": 1, "score_mean": 0.5, "score_std": 0.1, "success_rate": 0.2}
     table = format_markdown([{"name": "RTI [2,1,0]", "checkpoint": "x", "score": score, "latency": lat, "speedup_vs_dp": None}])

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import json
 from pathlib import Path
 
@@ -11,13 +13,13 @@ import torch
 from conftest import lift_config, tiny_config, tiny_policy
 from rtidp.evaluate.compare import (RowsFileError, Row, default_rows, load_rows, row_to_json, rows_from_json,
                                     save_rows)
-from rtidp.sampling.factory import RTI_DEFAULT, SamplerSpec
+from rtidp.sampling.factory import SamplerSpec
 
 SWEEP = Path(__file__).parents[1] / "configs" / "compare" / "pusht_rti_sweep.json"
 ROWS = [
     Row("DP", SamplerSpec("ddpm"), 8),
-    Row("RTI-clip [3,1,0] renoise", SamplerSpec("rti", rti_steps=(3, 1, 0), guess="renoise", clip_factor=10.0), 1),
-    Row("DDIM-10 first", SamplerSpec("rti", 10, (2, 1, 0), first_kind="ddim", step_kind="ddim"), 2, "other.safetensors"),
+    Row("RTI-clip [3,1,0] renoise", replace(SamplerSpec.paper(), rti_steps=(3, 1, 0), guess="renoise", clip_factor=10.0), 1),
+    Row("DDIM-10 first", replace(SamplerSpec.paper(), num_inference_steps=10, first_kind="ddim", step_kind="ddim"), 2, "other.safetensors"),
     Row("DDIM-3", SamplerSpec("ddim", 3), 1),
 ]
 
@@ -31,7 +33,8 @@ def test_rows_file_round_trip(tmp_path):
     assert data[2]["checkpoint"] == "other.safetensors" and "checkpoint" not in data[1]
     assert data[1]["sampler"]["rti_steps"] == [3, 1, 0]
     # every SamplerSpec field spelled out reads the same
-    full = [{**row_to_json(r), "sampler": {**r.spec.to_dict(), "rti_steps": list(r.spec.rti_steps)}} for r in ROWS]
+    full = [{**row_to_json(r), "sampler": {k: list(v) if isinstance(v, tuple) else v for k, v in r.spec.to_dict().items()}}
+            for r in ROWS]
     assert rows_from_json(full) == ROWS
 
 
@@ -47,12 +50,12 @@ def test_bundled_rows_files_load_and_name_bundled_checkpoints(path):
 def test_sweep_config_holds_the_rti_sweep_variants():
     rows = load_rows(SWEEP)
     assert len(rows) == 13 and len({r.name for r in rows}) == 13
-    assert rows[0] == Row("DP: DDPM-100, 8 actions", SamplerSpec("ddpm"), 8)
+    assert rows[0] == Row("DP: DDPM-100, 8 actions", SamplerSpec("ddpm"), 8, reference=True)
     assert rows[-1] == Row("DDIM-3 cold, 1 action", SamplerSpec("ddim", 3), 1)
     by_name = {r.name: r for r in rows}
-    assert by_name["RTI [20,10,0] renoise"].spec == SamplerSpec("rti", rti_steps=(20, 10, 0), guess="renoise")
+    assert by_name["RTI [20,10,0] renoise"].spec == replace(SamplerSpec.paper(), rti_steps=(20, 10, 0), guess="renoise")
     assert by_name["RTI [2,1,0] raw, 4 actions"].n_action_steps == 4
-    assert by_name["RTI [2,1,0] raw, DDIM-10 first"].spec == SamplerSpec("rti", 10, (2, 1, 0), first_kind="ddim")
+    assert by_name["RTI [2,1,0] raw, DDIM-10 first"].spec == replace(SamplerSpec.paper(), num_inference_steps=10, first_kind="ddim")
 
 
 GOOD = {"name": "r", "sampler": {"kind": "rti", "rti_steps": [2, 1, 0]}, "n_action_steps": 1}
@@ -95,17 +98,17 @@ def test_rows_file_missing_or_not_json(tmp_path):
 
 
 def test_default_rows_follow_the_task_and_discrete_strategy(tmp_path):
-    pusht = default_rows(None)
-    assert default_rows(None, tiny_config()) == pusht and len(pusht) == 9
-    assert pusht[-1].spec == RTI_DEFAULT and pusht[-1].n_action_steps == 8 and pusht[4].spec.guess == "raw"
+    pusht = default_rows(None, tiny_config())
+    assert len(pusht) == 9 and [r.reference for r in pusht] == [True] + [False] * 8
+    assert pusht[-1].spec == SamplerSpec.default() and pusht[-1].n_action_steps == 8 and pusht[4].spec == SamplerSpec.paper()
     lift = default_rows(None, lift_config(tmp_path / "x.hdf5"))  # raw gripper: RTI-clip
-    assert lift[:2] == [Row("DP (DDPM-100, 8 actions)", SamplerSpec("ddpm"), 8),
-                        Row("RTI-clip [2,1,0]", SamplerSpec("rti", rti_steps=(2, 1, 0), clip_factor=10.0), 1)]
-    assert lift[2].spec.clip_factor == 10.0 and lift[2].spec.rti_steps == RTI_DEFAULT.rti_steps
+    assert lift[:2] == [Row("DP (DDPM-100, 8 actions)", SamplerSpec("ddpm"), 8, reference=True),
+                        Row("RTI-clip [2,1,0]", replace(SamplerSpec.paper(), rti_steps=(2, 1, 0), clip_factor=10.0), 1)]
+    assert lift[2].spec.clip_factor == 10.0 and lift[2].spec.rti_steps == SamplerSpec.default().rti_steps
     scaled = default_rows([4, 3, 2, 1, 0], lift_config(tmp_path / "x.hdf5", scale=10.0))  # trained on gripper/10
     assert [r.name for r in scaled][-1] == "RTI auto K'=4 (raw)"
     assert all(r.spec.clip_factor is None for r in scaled) and scaled[-1].spec.rti_steps == (4, 3, 2, 1, 0)
-    tuned = default_rows(SamplerSpec("rti", rti_steps=(3, 2, 1, 0), guess="renoise"))
+    tuned = default_rows(replace(SamplerSpec.paper(), rti_steps=(3, 2, 1, 0), guess="renoise"), tiny_config())
     assert tuned[-1].name == "RTI auto K'=3 (renoise)" and tuned[-1].spec.guess == "renoise"
 
 
@@ -151,7 +154,7 @@ def test_cli_compare_rows_and_task_defaults(tmp_path, monkeypatch, capsys, lift_
 
 
 @pytest.mark.parametrize("rows, message", [
-    ([Row("far", SamplerSpec("rti", rti_steps=(200, 0)), 1)], "row 'far' does not suit its policy"),
+    ([Row("far", replace(SamplerSpec.paper(), rti_steps=(200, 0)), 1)], "row 'far' does not suit its policy"),
     ([Row("mine", SamplerSpec("ddpm"), 8, "missing.safetensors")], "row 'mine': checkpoint not found: missing"),
     ([Row("long", SamplerSpec("ddpm"), 99)], "row 'long' does not suit its policy"),
 ])

@@ -1,5 +1,6 @@
 """RTIController: the closed loop (history, queue, resets, warm start) over the stateless samplers."""
 
+from dataclasses import replace
 import pytest
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
@@ -53,7 +54,7 @@ def test_dp_mode_equals_open_loop_prediction_and_replans_every_n(policy):
 def test_rti_first_call_is_full_denoise_then_warm_start_of_the_shifted_chunk(policy):
     noise = policy.cfg.noise
     obs0, obs1 = _obs(3, 0), _obs(3, 1)
-    ctl = RTIController.from_policy(policy, SamplerSpec("rti", rti_steps=(2, 1, 0)), generator=torch.Generator().manual_seed(0))
+    ctl = RTIController.from_policy(policy, replace(SamplerSpec.paper(), rti_steps=(2, 1, 0)), generator=torch.Generator().manual_seed(0))
     a0 = ctl.select_action(obs0)
     assert ctl.last_nfe == 100
     g = torch.Generator().manual_seed(0)
@@ -78,7 +79,7 @@ def test_newest_observations_condition_the_prediction(policy):
 
 
 def test_per_environment_reset_restarts_only_those(policy):
-    spec = SamplerSpec("rti", rti_steps=(2, 1, 0))
+    spec = replace(SamplerSpec.paper(), rti_steps=(2, 1, 0))
 
     def run(prev_override=None):
         ctl = RTIController.from_policy(policy, spec, generator=torch.Generator().manual_seed(0))
@@ -112,7 +113,7 @@ def test_per_environment_reset_restarts_only_those(policy):
 
 
 def test_queue_of_several_actions_and_out_of_sync_environments(policy):
-    spec = SamplerSpec("rti", rti_steps=(2, 1, 0))
+    spec = replace(SamplerSpec.paper(), rti_steps=(2, 1, 0))
     ctl = RTIController.from_policy(policy, spec, n_action_steps=4, generator=torch.Generator().manual_seed(1))
     obs = _obs(2)
     acts = [ctl.select_action(obs) for _ in range(4)]
@@ -134,7 +135,7 @@ def test_queue_of_several_actions_and_out_of_sync_environments(policy):
 
 
 def test_select_chunk_hands_out_every_action(policy):
-    ctl = RTIController.from_policy(policy, SamplerSpec("rti"), n_action_steps=3, generator=torch.Generator().manual_seed(2))
+    ctl = RTIController.from_policy(policy, SamplerSpec.paper(), n_action_steps=3, generator=torch.Generator().manual_seed(2))
     c = ctl.select_chunk(_obs(2))
     assert c.shape == (2, 3, 2) and torch.equal(c, ctl.last_chunk[:, 1:4])
     ctl.select_chunk(_obs(2, 1))
@@ -146,7 +147,7 @@ def test_user_eps_network_and_diffusers_scheduler_objects(policy):
     net = policy.model  # stands for a user's own nn.Module
 
     def make(schedule, **kw):
-        return RTIController(net, schedule, n_obs_steps=2, horizon=16, action_dim=2, steps=(2, 1, 0),
+        return RTIController(net, schedule, n_obs_steps=2, horizon=16, action_dim=2, spec=SamplerSpec.paper(),
                              obs_to_cond=policy.global_cond, chunk_to_action=policy.from_model_space,
                              generator=torch.Generator().manual_seed(3), **kw)
 
@@ -171,14 +172,14 @@ def test_user_eps_network_and_diffusers_scheduler_objects(policy):
 
 def test_dtype_follows_the_inputs(policy):
     p64 = tiny_policy().double().eval()
-    ctl = RTIController.from_policy(p64, SamplerSpec("rti"), generator=torch.Generator().manual_seed(0))
+    ctl = RTIController.from_policy(p64, SamplerSpec.paper(), generator=torch.Generator().manual_seed(0))
     for k in range(2):
         a = ctl.select_action(_obs(2, k).double())
     assert a.dtype == torch.float64 and ctl.prev.dtype == torch.float64
 
 
 def test_bad_inputs_are_named(policy):
-    ctl = RTIController.from_policy(policy, SamplerSpec("rti"))
+    ctl = RTIController.from_policy(policy, SamplerSpec.paper())
     with pytest.raises(ValueError, match="shape \\(B, 20\\)"):
         ctl.select_action(torch.zeros(2, 2, 20))
     bad = _obs(2)
@@ -191,11 +192,11 @@ def test_bad_inputs_are_named(policy):
     ctl.reset()
     assert ctl.select_action(_obs(3)).shape == (3, 2)  # a full reset allows a new batch size
     with pytest.raises(ValueError, match="does not fit in the horizon"):
-        RTIController.from_policy(policy, SamplerSpec("rti"), n_action_steps=16)
+        RTIController.from_policy(policy, SamplerSpec.paper(), n_action_steps=16)
     with pytest.raises(ValueError, match="positive integer"):
-        RTIController.from_policy(policy, SamplerSpec("rti"), n_action_steps=0)
+        RTIController.from_policy(policy, SamplerSpec.paper(), n_action_steps=0)
     with pytest.raises(ValueError, match="obs is on meta but the policy is on cpu"):
-        RTIController.from_policy(policy, SamplerSpec("rti")).select_action(torch.zeros(2, 20, device="meta"))
+        RTIController.from_policy(policy, SamplerSpec.paper()).select_action(torch.zeros(2, 20, device="meta"))
     broken = tiny_policy().eval()
     broken.action_normalizer.scale.zero_()
     with pytest.raises(FloatingPointError, match="zero scale"):
@@ -206,7 +207,7 @@ def test_predict_from_a_longer_window_uses_the_newest_steps_and_returns_a_copy(p
     net = policy.model
 
     def make():
-        return RTIController(net, NoiseConfig(), n_obs_steps=2, horizon=16, action_dim=2, steps=(2, 1, 0),
+        return RTIController(net, NoiseConfig(), n_obs_steps=2, horizon=16, action_dim=2, spec=SamplerSpec.paper(),
                              generator=torch.Generator().manual_seed(0))
 
     window = torch.rand(2, 4, 20)

@@ -10,18 +10,20 @@ import torch
 from diffusers import DDIMScheduler
 
 from conftest import started_from_tiny_dp, synthetic_dataset, tiny_config, tiny_policy
-from rtidp.config import ConfigError, ConsistencyConfig, NoiseConfig, PolicyConfig
+from tolerances import assert_float32_close, layer_depth
+from rtidp.config import ConfigError, NoiseConfig, PolicyConfig
+from rtidp.kinds.cp import ConsistencyConfig
 from rtidp.control.controller import RTIController
 from rtidp.sampling.consistency import CLEAN, ConsistencySampler, Levels, boundary_scalings, ctm_g, student_grid
 from rtidp.sampling.factory import SamplerSpec
 from rtidp.sampling.full import FullSampler
-from rtidp.train.consistency import CTMObjective
+from rtidp.kinds.ctm import CTMObjective
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def cp_config(teacher: str | None = None, **train: object) -> PolicyConfig:
-    return dataclasses.replace(tiny_config(**train), method="cp", cp=ConsistencyConfig(teacher=teacher))
+    return dataclasses.replace(tiny_config(**train), method="cp", section=ConsistencyConfig(teacher=teacher))
 
 
 def full(k: int, b: int) -> torch.Tensor:
@@ -57,7 +59,9 @@ def test_student_starts_as_teacher_and_takes_any_stop_time():
     t = torch.tensor([0, 5, 30, 99])
     with torch.no_grad():
         for s in (torch.full((4,), CLEAN), torch.tensor([0, 1, 2, 3])):
-            assert torch.allclose(student.eps(x, t, cond, s), -teacher.eps(x, t, cond), atol=1e-6)
+            # the teacher's function through a wider conditioning layer (the stop time's embedding, zero weights)
+            assert_float32_close(student.eps(x, t, cond, s), -teacher.eps(x, t, cond), layer_depth(student.model),
+                                 what="student at start")
     with pytest.raises(ValueError, match="stop time"):
         student.model(x, t, cond)
 
@@ -117,8 +121,13 @@ def test_ctm_objective_checks_its_pair():
     with pytest.raises(ValueError, match="obs_normalizer differs"):
         CTMObjective(other, teacher)
     with pytest.raises(ConfigError, match="cp.chain"):
-        PolicyConfig(method="cp", cp=ConsistencyConfig(chain=(100,)))
-    PolicyConfig(cp=ConsistencyConfig(chain=(100,)))  # a DP config ignores the CP section
+        PolicyConfig(method="cp", section=ConsistencyConfig(chain=(100,)))
+    with pytest.raises(ConfigError, match="section must be null for a dp policy"):
+        PolicyConfig(section=ConsistencyConfig())  # a DP has no section of its own
+    old = PolicyConfig().to_dict() | {"sdp": {"constant_weight": 0.2, "chunk_weight": 0.8}, "cp": {"chain": [100]}}
+    assert PolicyConfig.from_dict(old) == PolicyConfig()  # files from before kinds had sections: other kinds' dropped
+    cp = PolicyConfig.from_dict({**old, "method": "cp", "cp": {"teacher": "t.safetensors"}})
+    assert cp.section == ConsistencyConfig(teacher="t.safetensors") and "sdp" not in cp.to_dict()
 
 
 def test_bench_times_the_student(distilled):
@@ -150,6 +159,6 @@ def test_half_precision_copy_loads_as_float32_and_predicts_alike(distilled, tmp_
 
 def test_cp_config_checks_chain_and_conditioning():
     with pytest.raises(ConfigError, match="must start at the top level 99"):
-        PolicyConfig(method="cp", cp=ConsistencyConfig(chain=(94, 99)))
+        PolicyConfig(method="cp", section=ConsistencyConfig(chain=(94, 99)))
     with pytest.raises(ConfigError, match="obs_as_global_cond"):
         PolicyConfig(method="cp", model=dataclasses.replace(tiny_config().model, obs_as_global_cond=False))

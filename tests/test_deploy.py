@@ -11,12 +11,13 @@ import pytest
 import torch
 
 from conftest import tiny_config, tiny_policy
+from tolerances import assert_float32_close, float32_atol, layer_depth
 from rtidp import RTIController
 from rtidp.config import DiscreteConfig, NoiseConfig
 from rtidp.deploy.compiled import CompiledWarm, cache_dir, fast_samplers
 from rtidp.deploy.graph import draw_noise
 from rtidp.evaluate.paper_loop import PaperRTILoop
-from rtidp.sampling.factory import RTI_DEFAULT, SamplerSpec, make_warm
+from rtidp.sampling.factory import SamplerSpec, make_warm
 from rtidp.sampling.rti import WarmStart
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -35,9 +36,9 @@ def _inputs(policy, b, seed=0):
 
 
 @pytest.mark.parametrize("spec", [
-    SamplerSpec("rti", rti_steps=(2, 1, 0)),
-    SamplerSpec("rti", rti_steps=(10, 5, 0), guess="renoise"),
-    SamplerSpec("rti", rti_steps=(3, 2, 1, 0), guess="renoise", tail="extrapolate"),
+    dataclasses.replace(SamplerSpec.paper(), rti_steps=(2, 1, 0)),
+    dataclasses.replace(SamplerSpec.paper(), rti_steps=(10, 5, 0), guess="renoise"),
+    dataclasses.replace(SamplerSpec.paper(), rti_steps=(3, 2, 1, 0), guess="renoise", tail="extrapolate"),
 ])
 def test_compiled_warm_step_is_bit_identical_to_the_eager_one(policy, spec):
     warm = make_warm(spec, policy.cfg.noise)
@@ -53,7 +54,7 @@ def test_compiled_warm_step_is_bit_identical_to_the_eager_one(policy, spec):
 def test_compiled_warm_step_with_rti_clip_on_a_gripper_policy():
     cfg = dataclasses.replace(tiny_config(), discrete=DiscreteConfig(dims=(1,)))
     policy = tiny_policy(cfg).eval()
-    warm = make_warm(SamplerSpec("rti", clip_factor=10.0), policy.cfg.noise, (1,))
+    warm = make_warm(dataclasses.replace(SamplerSpec.paper(), clip_factor=10.0), policy.cfg.noise, (1,))
     cond, prev = _inputs(policy, 2)
     ref = warm.run(policy.eps, prev, 1, cond, torch.Generator().manual_seed(1))[0]
     assert torch.equal(CompiledWarm(policy, warm).run(None, prev, 1, cond, torch.Generator().manual_seed(1))[0], ref)
@@ -61,7 +62,7 @@ def test_compiled_warm_step_with_rti_clip_on_a_gripper_policy():
 
 def test_default_controller_matches_eager_step_for_step_and_caches_its_graph(policy):
     obs = [torch.rand(2, 20, generator=torch.Generator().manual_seed(i)) * 512 for i in range(5)]
-    spec = dataclasses.replace(RTI_DEFAULT, execute="one")  # a warm start on every call
+    spec = dataclasses.replace(SamplerSpec.default(), execute="one")  # a warm start on every call
     fast = RTIController.from_policy(policy, spec, generator=torch.Generator().manual_seed(0))
     slow = RTIController.from_policy(policy, spec, backend="eager", generator=torch.Generator().manual_seed(0))
     assert isinstance(fast.warm, CompiledWarm) and isinstance(slow.warm, WarmStart)
@@ -79,13 +80,16 @@ def test_default_controller_matches_eager_step_for_step_and_caches_its_graph(pol
     assert fresh.compiled(2) is not None and fresh.max_abs_diff[2] == 0.0
 
 
-def test_uncovered_warm_starts_fall_back_to_the_python_loop(policy):
-    _, _, warm = fast_samplers(policy, SamplerSpec("rti", step_kind="ddim", rti_steps=(2, 1, 0)))
-    assert isinstance(warm, WarmStart)
-    _, _, warm = fast_samplers(policy, SamplerSpec("rti", escalate=0.1, escalate_steps=(10, 5, 0)))
-    assert isinstance(warm, WarmStart)
+def test_uncovered_warm_starts_fall_back_to_the_python_loop_and_say_so(policy, caplog):
+    fast = fast_samplers(policy, dataclasses.replace(SamplerSpec.paper(), step_kind="ddim"))
+    assert isinstance(fast.warm, WarmStart) and fast.backend_used == "jit" and "DDIM warm steps" in fast.note
+    fast = fast_samplers(policy, dataclasses.replace(SamplerSpec.paper(), escalate=0.1, escalate_steps=(10, 5, 0)))
+    assert isinstance(fast.warm, WarmStart) and fast.backend_used == "jit"
+    assert fast_samplers(policy, SamplerSpec.paper()).backend_used == "graph"
+    ctl = RTIController.from_policy(tiny_policy().double(), SamplerSpec.paper())  # float64 weights: no trace, eager
+    assert ctl.backend_used == "eager" and "float64" in ctl.backend_note
     with pytest.raises(ValueError, match="unknown backend"):
-        fast_samplers(policy, RTI_DEFAULT, "tpu")
+        fast_samplers(policy, SamplerSpec.default(), "tpu")
 
 
 def test_paper_loop_reproduces_the_raw_rti_chunks(policy):
@@ -113,7 +117,7 @@ def test_export_and_onnxruntime_only_runner_reproduce_rtidp(tmp_path):
 
     cfg = dataclasses.replace(tiny_config(), noise=NoiseConfig(num_train_timesteps=10))
     policy = tiny_policy(cfg).eval()
-    spec = SamplerSpec("rti", rti_steps=(3, 1, 0), guess="renoise")
+    spec = dataclasses.replace(SamplerSpec.paper(), rti_steps=(3, 1, 0), guess="renoise")
     meta = export_policy(policy, tmp_path / "exp", spec)
     assert meta["warm"]["n_noise"] == 3 and meta["first"]["n_noise"] == 10  # renoise + t=3, t=1; start + 9 steps
     assert meta["n_action_steps"] == 1  # the paper's step list: one action per prediction
@@ -146,8 +150,13 @@ def test_export_and_onnxruntime_only_runner_reproduce_rtidp(tmp_path):
     """)
     subprocess.run([sys.executable, "-c", script], check=True)
     out = np.load(tmp_path / "out.npz")
-    assert np.abs(out["c0"] - ref0.numpy()).max() < 1e-5
-    assert np.abs(out["c1"] - ref1.numpy()).max() < 1e-5
-    assert np.abs(out["a1"] - policy.from_model_space(ref1).numpy()).max() < 1e-2  # px, on a 0-512 range
+    # ONNX Runtime's kernels against torch's: float32 rounding through every network call (tests/tolerances.py);
+    # the warm step starts from the runner's own first chunk, so its depth counts the first prediction's 10 calls too
+    d = layer_depth(policy.model)
+    assert_float32_close(out["c0"], ref0, 10 * d, what="first chunk")
+    assert_float32_close(out["c1"], ref1, (10 + 3) * d, what="warm chunk")
+    a_ref = policy.from_model_space(ref1)  # px, on a 0-512 range: the chunk's bound divided by the scale, + 2 roundings
+    px = float32_atol(ref1, (10 + 3) * d) / float(policy.action_normalizer.scale.abs().min())
+    assert_float32_close(out["a1"], a_ref, 2, extra=px, what="warm actions")
     assert out["acts"].shape == (3, B, 2) and np.isfinite(out["acts"]).all()
     assert json.loads((tmp_path / "exp" / "policy.json").read_text())["format"] == "rtidp-onnx/1"

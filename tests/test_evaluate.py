@@ -1,3 +1,4 @@
+from dataclasses import replace
 import json
 
 import pytest
@@ -56,11 +57,12 @@ def test_cli_eval_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
 def test_short_rti_evaluation_end_to_end(tmp_path):
     out = tmp_path / "rti.json"
     rc = main(["eval", "--checkpoint", str(_policy_file(tmp_path)), "--sampler", "rti", "--rti-steps", "2,1,0",
-               "--guess", "renoise", "--episodes", "2", "--max-steps", "6", "--workers", "1", "--batch", "2",
+               "--execute", "one", "--episodes", "2", "--max-steps", "6", "--workers", "1", "--batch", "2",
                "--json", str(out)])
     assert rc == 0
     r = json.loads(out.read_text())
     assert r["n_action_steps"] == 1 and r["rti_steps"] == [2, 1, 0] and r["guess"] == "renoise"
+    assert r["backend"] == "graph" and r["backend_used"] == "graph"  # what ran is recorded beside what was asked
     assert r["discrete_strategy"] == "none"
     # 6 predictions for the batch of 2 episodes; the first two (a full denoise, a warm start) are warm-up
     assert r["n_timed_predictions"] == 4 and r["nfe_per_prediction"] == 3.0
@@ -71,11 +73,11 @@ def test_compare_end_to_end_writes_table_and_plot(tmp_path, monkeypatch):
     from rtidp.evaluate.compare import Row, compare, write_outputs
 
     ckpt = str(_policy_file(tmp_path))
-    rows = [Row("DP", SamplerSpec("ddim", 2), 8), Row("RTI", SamplerSpec("rti", num_inference_steps=None, rti_steps=(1, 0)), 1)]
+    rows = [Row("DP", SamplerSpec("ddim", 2), 8, reference=True), Row("RTI", replace(SamplerSpec.paper(), num_inference_steps=None, rti_steps=(1, 0)), 1)]
     import rtidp.evaluate.compare as cmp
 
     obs = torch.rand(8, 2, 20) * 512
-    monkeypatch.setattr(cmp, "observation_sample", lambda checkpoint, n=256, seed=0: obs)  # tiny policy: no dataset
+    monkeypatch.setattr(cmp, "observation_sample", lambda checkpoint, n=256, seed=0, dataset=None: obs)  # tiny policy: no dataset
     res = compare(ckpt, rows, n_episodes=2, workers=1, latency_calls=3, max_steps=8, progress=False)
     assert [r["name"] for r in res] == ["DP", "RTI"]
     assert res[0]["speedup_vs_dp"] == 1.0 and res[1]["latency"]["nfe"] == 2.0

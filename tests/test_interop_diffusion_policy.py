@@ -5,6 +5,7 @@ Fixtures: tests/fixtures/diffusion_policy/*.ckpt were written by diffusion_polic
 outputs of the reloaded diffusion_policy policy object (diffusers 0.11.1, as diffusion_policy pins).
 """
 
+from dataclasses import replace
 import os
 from pathlib import Path
 
@@ -21,6 +22,7 @@ from rtidp.interop.safe_pickle import UnsafePickleError, load_checkpoint, to_pla
 from rtidp.model.checkpoint import CheckpointError, load_policy
 from rtidp.sampling.factory import SamplerSpec
 from rtidp.sampling.full import FullSampler
+from tolerances import assert_float32_close, float32_atol, layer_depth
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tiny networks run fastest on one thread
 
@@ -41,11 +43,75 @@ def loaded(request):
     return request.param, load_dp_checkpoint(_ckpt(request.param)), _golden(request.param)
 
 
+class _Diffusers011Step:
+    """diffusers 0.11.1's DDPMScheduler.step (epsilon, fixed_small, clip_sample), which diffusion_policy pins and its
+    goldens ran, transcribed with FullSampler's step signature: its coefficients use the stored betas[t] and alphas[t];
+    rtidp's step (newer diffusers' formulas) derives them from alphas_cumprod (1 - abar_t / abar_t-1)."""
+
+    def __init__(self, scheduler):
+        self.s = scheduler
+
+    def coeffs(self, t):
+        s = self.s
+        a_t, a_prev = s.alphas_cumprod[t], s.alphas_cumprod[t - 1] if t > 0 else s.one
+        c0 = (a_prev ** 0.5 * s.betas[t]) / (1 - a_t)
+        cx = s.alphas[t] ** 0.5 * (1 - a_prev) / (1 - a_t)
+        std = torch.clamp((1 - a_prev) / (1 - a_t) * s.betas[t], min=1e-20) ** 0.5 if t > 0 else None
+        return (1 - a_t) ** 0.5, a_t ** 0.5, c0, cx, std
+
+    def __call__(self, e, t, x, generator):
+        sb, sa, c0, cx, std = self.coeffs(int(t))
+        prev = c0 * ((x - sb * e) / sa).clamp(-1, 1) + cx * x
+        if std is not None:
+            prev = prev + std * torch.randn(e.shape, generator=generator, dtype=e.dtype)
+        return prev
+
+
+def _dp_sampler(policy):
+    """DDPM over all steps with diffusion_policy's (diffusers 0.11's) step arithmetic."""
+    sampler = FullSampler(policy.cfg.noise)
+    sampler.step = _Diffusers011Step(sampler.scheduler)
+    return sampler
+
+
+def _formula_gap_bound(policy, shape, seed):
+    """First-order bound on how far rtidp's DDPM chunk lies from the 0.11 step's for the same noise: per step the two
+    formulas' coefficients differ by the float32 rounding of beta_t, moving x_t-1 by at most
+    |dc0| |x0| + |dcx| |x_t| + |dsigma| |z_t| (|x0| <= 1, clipped; |x_t| bounded by the same recursion; z_t the
+    sampler's own draws for `seed`), carried through the later steps with gain <= 1 (the denoiser contracts)."""
+    sampler = FullSampler(policy.cfg.noise)
+    ours, theirs = sampler.step, _Diffusers011Step(sampler.scheduler)
+    g = torch.Generator().manual_seed(seed)
+    x_max, gap = float(torch.randn(shape, generator=g).abs().max()), 0.0
+    for t in sampler.scheduler.timesteps.tolist():
+        _, _, c0, cx, std = ours.coeffs(t)
+        _, _, c0_, cx_, std_ = theirs.coeffs(t)
+        z = float(torch.randn(shape, generator=g).abs().max()) if std is not None else 0.0
+        gap += float(abs(c0 - c0_)) + float(abs(cx - cx_)) * x_max + (float(abs(std - std_)) * z if z else 0.0)
+        x_max = float(c0) + float(cx) * x_max + (float(std) * z if z else 0.0)
+    return gap
+
+
+def _predict_both(policy, g):
+    """predict_action on the goldens' observations and global-generator seed: with the 0.11 step and with rtidp's."""
+    outs = []
+    for sampler in (_dp_sampler(policy), None):
+        torch.manual_seed(int(g["chunk_seed"]))  # diffusion_policy's predict_action draws from the global generator
+        outs.append(policy.predict_action(g["obs"], sampler=sampler))
+    return outs
+
+
+def _norm_rounding(policy, raw):
+    """The action normaliser's roundings in a comparison of unnormalised chunks in normalised space: ours
+    (unnormalise, normalise: 4) and the golden's (unnormalise: 2), at the magnitude of x * scale."""
+    return float32_atol(raw * policy.action_normalizer.scale, 6)
+
+
 def test_network_and_normalizer_match_diffusion_policy(loaded):
     v, policy, g = loaded
     with torch.no_grad():
         out = policy.model(g["eps_x"], g["eps_t"], g.get("eps_cond"))
-    assert (out - g["eps_out"]).abs().max().item() <= 1e-5
+    assert_float32_close(out, g["eps_out"], layer_depth(policy.model), what="network")
     for name in ("obs", "action"):
         norm = getattr(policy, f"{name}_normalizer")
         assert torch.equal(norm.scale, g[f"normalizer_{name}_scale"]) and torch.equal(norm.offset, g[f"normalizer_{name}_offset"])
@@ -54,30 +120,40 @@ def test_network_and_normalizer_match_diffusion_policy(loaded):
 
 
 def test_full_ddpm_chunk_matches_with_the_same_noise(loaded):
-    """diffusers 0.11 computes the step variance from the stored betas, newer ones from alphas_cumprod: ~2e-5."""
+    """With diffusers 0.11's step arithmetic (the goldens') rtidp's network and DDPM loop give diffusion_policy's
+    chunk to float32 rounding through 100 network calls; rtidp's own step (newer diffusers: coefficients from
+    alphas_cumprod, not the stored betas) adds the formula gap (~2.4e-5), bounded by _formula_gap_bound and measured
+    here on the same kernels and noise."""
     v, policy, g = loaded
-    seed = int(g["chunk_seed"])
-    cond = policy.global_cond(g["obs"])
-    n = FullSampler(policy.cfg.noise).sample(policy.eps, cond, (3, 16, policy.sample_dim), torch.Generator().manual_seed(seed))
-    assert (n[..., :2] - g["nchunk"][..., :2]).abs().max().item() <= 1e-4
-    torch.manual_seed(seed)  # diffusion_policy's predict_action draws from the global generator
-    out = policy.predict_action(g["obs"])
+    seed, shape, depth = int(g["chunk_seed"]), (3, 16, policy.sample_dim), 100 * layer_depth(policy.model)
     norm = policy.action_normalizer.normalize
-    assert (norm(out["action_pred"]) - norm(g["action_pred"])).abs().max().item() <= 1e-4
+    cond = policy.global_cond(g["obs"])
+    n_dp = _dp_sampler(policy).sample(policy.eps, cond, shape, torch.Generator().manual_seed(seed))
+    assert_float32_close(n_dp[..., :2], g["nchunk"][..., :2], depth, what="chunk, 0.11 step")
+    n = FullSampler(policy.cfg.noise).sample(policy.eps, cond, shape, torch.Generator().manual_seed(seed))
+    bound = _formula_gap_bound(policy, shape, seed)
+    assert float((n - n_dp)[..., :2].abs().max()) <= bound  # same machine, same noise: the formulas alone
+    out_dp, out = _predict_both(policy, g)
     assert out["action"].shape == g["action"].shape == (3, 8, 2)
-    assert (norm(out["action"]) - norm(g["action"])).abs().max().item() <= 1e-4
+    for key in ("action_pred", "action"):
+        assert_float32_close(norm(out_dp[key]), norm(g[key]), depth, extra=_norm_rounding(policy, g[key]), what=key)
+        gap = float((norm(out[key]) - norm(out_dp[key])).abs().max())
+        assert gap <= bound
+        assert_float32_close(norm(out[key]), norm(g[key]), depth, extra=gap + _norm_rounding(policy, g[key]),
+                             what=f"{key}, rtidp's step")
 
 
 def test_ema_weights_are_the_default(loaded):
     v, policy, g = loaded
     raw = load_dp_checkpoint(_ckpt(v), use_ema=False)
-    with torch.no_grad():
-        assert not torch.equal(raw.model(g["eps_x"], g["eps_t"], g.get("eps_cond")), g["eps_out"])
+    with torch.no_grad():  # farther from the goldens than float32 rounding (not just unequal: so is the EMA model here)
+        diff = float((raw.model(g["eps_x"], g["eps_t"], g.get("eps_cond")) - g["eps_out"]).abs().max())
+    assert diff > float32_atol(g["eps_out"], layer_depth(raw.model))
 
 
 def test_rti_runs_and_import_round_trips(loaded, tmp_path):
     v, policy, g = loaded
-    ctl = RTIController.from_policy(policy, SamplerSpec("rti", rti_steps=(2, 1, 0)), generator=torch.Generator().manual_seed(0))
+    ctl = RTIController.from_policy(policy, replace(SamplerSpec.paper(), rti_steps=(2, 1, 0)), generator=torch.Generator().manual_seed(0))
     for k in range(3):
         a = ctl.select_action(g["obs"][:, -1])
     assert a.shape == (3, 2) and ctl.last_nfe == 3 and torch.isfinite(a).all()
@@ -140,12 +216,15 @@ class _DPPolicy:
 
 def test_live_policy_wrapper_keeps_predict_action_and_reset():
     policy, g = load_dp_checkpoint(_ckpt("global")), _golden("global")
-    rti = DPPolicyRTI(_DPPolicy(policy), steps=(2, 1, 0), n_action_steps=1)
+    rti = DPPolicyRTI(_DPPolicy(policy), SamplerSpec.paper())
     torch.manual_seed(int(g["chunk_seed"]))  # same global draws as diffusion_policy's predict_action
     first = rti.predict_action({"obs": g["obs"]})
     norm = policy.action_normalizer.normalize
     assert first["action"].shape == (3, 1, 2) and first["action_pred"].shape == (3, 16, 2)
-    assert (norm(first["action_pred"]) - norm(g["action_pred"])).abs().max().item() <= 1e-4
+    out_dp, out = _predict_both(policy, g)  # the formula gap of rtidp's step, on this machine's kernels
+    gap = float((norm(out["action_pred"]) - norm(out_dp["action_pred"])).abs().max())
+    assert_float32_close(norm(first["action_pred"]), norm(g["action_pred"]), 100 * layer_depth(policy.model),
+                         extra=gap + _norm_rounding(policy, g["action_pred"]), what="wrapper's first chunk")
     assert rti.controller.last_nfe == 100
     second = rti.predict_action({"obs": g["obs"]})
     assert rti.controller.last_nfe == 3 and torch.isfinite(second["action"]).all()

@@ -5,6 +5,7 @@ processors; scripts/fixtures/make_lerobot_fixture.py, versions in its README); t
 of the reloaded lerobot policy and processors (diffusers 0.35.2).
 """
 
+from dataclasses import replace
 import json
 import shutil
 from pathlib import Path
@@ -20,6 +21,7 @@ from rtidp.interop.lerobot import UnsupportedLeRobotPolicy, load_lerobot_policy
 from rtidp.model.checkpoint import CheckpointError, load_policy
 from rtidp.sampling.factory import SamplerSpec
 from rtidp.sampling.full import FullSampler
+from tolerances import assert_float32_close, float32_atol, layer_depth
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # tiny networks run fastest on one thread
 
@@ -42,19 +44,33 @@ def _env_obs(g):
     return torch.cat([g["obs_env_state"], g["obs_state"]], dim=-1)
 
 
+def _action_norm_rounding(policy, raw):
+    """Comparing raw actions in normalised space: LeRobot's min-max unnormalise ((y + 1) / 2 * (max - min) + min: 4
+    roundings) against ours ((y - offset) / scale, then normalise: 4), at the magnitude of raw * scale."""
+    return float32_atol(raw * policy.action_normalizer.scale, 8)
+
+
 def test_network_conditioning_and_chunk_match_lerobot(policy, golden):
+    """To float32 rounding (tests/tolerances.py): the network through its layers, the DDPM chunk through 100 calls
+    of it (diffusers' own step formulas on both sides), the conditioning through the two normaliser formulas."""
     g = golden
+    depth = layer_depth(policy.model)
     with torch.no_grad():
-        assert (policy.model(g["eps_x"], g["eps_t"], g["eps_cond"]) - g["eps_out"]).abs().max().item() <= 1e-5
-    assert (policy.global_cond(_env_obs(g)) - g["global_cond"]).abs().max().item() <= 1e-5
+        assert_float32_close(policy.model(g["eps_x"], g["eps_t"], g["eps_cond"]), g["eps_out"], depth, what="network")
+    obs, n_obs = _env_obs(g)[:, -policy.n_obs_steps:, list(policy.cfg.data.obs_index)], policy.obs_normalizer
+    # LeRobot: (x - min) / (max - min) * 2 - 1 (4 roundings); ours: x * scale + offset with scale and offset computed
+    # from the same statistics (2 + 4), at the magnitude of its two terms
+    magnitude = float(((obs * n_obs.scale).abs() + n_obs.offset.abs()).max())
+    assert_float32_close(policy.global_cond(_env_obs(g)), g["global_cond"], 10, magnitude=magnitude, what="conditioning")
     seed = int(g["chunk_seed"])
     n = FullSampler(policy.cfg.noise).sample(policy.eps, g["global_cond"], (3, 16, 2), torch.Generator().manual_seed(seed))
-    assert (n - g["nchunk"]).abs().max().item() <= 1e-4
+    assert_float32_close(n, g["nchunk"], 100 * depth, what="chunk")
     torch.manual_seed(seed)  # lerobot's predict_action_chunk draws from the global generator
     out = policy.predict_action(_env_obs(g))
     assert out["action"].shape == g["action_chunk_raw"].shape == (3, 8, 2)  # lerobot's slice: [To - 1, To - 1 + 8)
     norm = policy.action_normalizer.normalize
-    assert (norm(out["action"]) - norm(g["action_chunk_raw"])).abs().max().item() <= 1e-4
+    assert_float32_close(norm(out["action"]), norm(g["action_chunk_raw"]), 100 * depth,
+                         extra=_action_norm_rounding(policy, g["action_chunk_raw"]), what="actions")
     assert policy.cfg.task == "pusht_state" and policy.info["legacy_normalization"] is False
 
 
@@ -67,8 +83,9 @@ def test_controller_select_action_matches_lerobot_select_action(policy, golden):
     ctl.window.push(obs[:, 0])  # lerobot: populate_queues(s_0) then select_action(s_1)
     a = ctl.select_action(obs[:, 1])
     norm = policy.action_normalizer.normalize
-    assert (norm(a) - norm(g["select_action_raw"])).abs().max().item() <= 1e-4
-    rti = RTIController.from_policy(policy, SamplerSpec("rti", rti_steps=(2, 1, 0)), generator=torch.Generator().manual_seed(0))
+    assert_float32_close(norm(a), norm(g["select_action_raw"]), 100 * layer_depth(policy.model),
+                         extra=_action_norm_rounding(policy, g["select_action_raw"]), what="select_action")
+    rti = RTIController.from_policy(policy, replace(SamplerSpec.paper(), rti_steps=(2, 1, 0)), generator=torch.Generator().manual_seed(0))
     for k in range(3):
         rti.select_action(obs[:, 1])
     assert rti.last_nfe == 3
@@ -135,3 +152,19 @@ def test_missing_files_are_named(tmp_path):
     with pytest.raises(CheckpointError, match="without config.json"):
         load_policy_any(tmp_path)
     assert issubclass(UnsupportedLeRobotPolicy, CheckpointError)
+
+
+def test_observations_by_lerobot_name_equal_the_flat_env_order(policy):
+    """A LeRobot folder's controller takes {"observation.state", "observation.environment_state"} in LeRobot's terms;
+    the flat array stays rtidp's env order [keypoints 18, agent 2]; both give the same actions for the same seed."""
+    assert policy.cfg.data.obs_features == (("observation.state", 2), ("observation.environment_state", 18))
+    obs = torch.rand(3, 20, generator=torch.Generator().manual_seed(0)) * 512
+    named = {"observation.state": obs[:, 18:], "observation.environment_state": obs[:, :18]}
+    a = RTIController.from_policy(policy, SamplerSpec.paper(), backend="eager", seed=5)
+    b = RTIController.from_policy(policy, SamplerSpec.paper(), backend="eager", seed=5)
+    for _ in range(3):
+        assert torch.equal(a.select_action(named), b.select_action(obs))
+    with pytest.raises(ValueError, match="differ from the policy's"):
+        a.select_action({"observation.state": obs[:, 18:]})
+    with pytest.raises(ValueError, match="must have shape"):
+        a.select_action({"observation.state": obs[:, :3], "observation.environment_state": obs[:, :18]})

@@ -89,3 +89,43 @@ def test_push_t_paths_do_not_import_robosuite():
             "rtidp.data.dataset, rtidp.interop; print('robosuite' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False" and "robosuite" not in out.stderr
+
+
+def test_no_two_modules_import_each_other():
+    """A direct two-way import (lazy ones included) is the smallest cycle; named here so a failure says which pair."""
+    graph = import_graph()
+    pairs = sorted({tuple(sorted((a, b))) for a, ts in graph.items() for b in ts if a in graph.get(b, set())})
+    assert pairs == []
+
+
+def test_modules_stay_readable():
+    long = {str(p.relative_to(SRC)): n for p in SRC.rglob("*.py") if (n := len(p.read_text().splitlines())) > 400}
+    assert long == {}
+
+
+def test_policy_kinds_are_named_only_in_their_registry():
+    """No `if method == "sdp"` outside rtidp.kinds (and the SDP / CP samplers' own name constants)."""
+    import re
+
+    pattern = re.compile(r'"sdp"|"cp"|== "dp"')
+    allowed = {"kinds", "sampling/streaming.py", "sampling/consistency.py"}
+    hits = [f"{p.relative_to(SRC)}:{i}" for p in SRC.rglob("*.py") for i, line in enumerate(p.read_text().splitlines(), 1)
+            if pattern.search(line) and not any(str(p.relative_to(SRC / "rtidp")).startswith(a) for a in allowed)]
+    assert hits == []
+
+
+def test_samplers_implement_the_protocols():
+    from rtidp.config import NoiseConfig
+    from rtidp.deploy.compiled import CompiledWarm
+    from rtidp.sampling import base
+    from rtidp.sampling.consistency import ConsistencySampler
+    from rtidp.sampling.full import FullSampler
+    from rtidp.sampling.rti import WarmStart
+    from rtidp.sampling.streaming import StreamingSampler
+
+    n = NoiseConfig()
+    assert isinstance(FullSampler(n), base.Sampler) and isinstance(ConsistencySampler(n, (99,)), base.Sampler)
+    assert isinstance(WarmStart(n), base.WarmSampler)
+    sdp = StreamingSampler(n, 20, 2, 8)
+    assert isinstance(sdp, base.Sampler) and isinstance(sdp, base.WarmSampler)
+    assert all(callable(getattr(CompiledWarm, m, None)) for m in ("run",)) and isinstance(CompiledWarm.nfe, property)

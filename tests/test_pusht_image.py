@@ -4,6 +4,8 @@ worst frame 99.40 %, mean abs difference 0.078 of 255)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -182,7 +184,7 @@ def test_image_policy_closed_loop_in_the_simulator(tmp_path, one_thread):
     try:
         DiffusionPolicy.global_cond = (  # type: ignore[method-assign]
             lambda self, *a, **k: calls.append(torch.is_grad_enabled()) or original(self, *a, **k))
-        s = evaluate(EvalConfig(checkpoint=str(path), sampler=SamplerSpec("rti", rti_steps=(2, 1, 0)), n_episodes=2, n_action_steps=1, batch=2,
+        s = evaluate(EvalConfig(checkpoint=str(path), sampler=replace(SamplerSpec.paper(), rti_steps=(2, 1, 0)), n_episodes=2, n_action_steps=1, batch=2,
                                 max_steps=6, workers=1, threads_per_worker=1, warmup_calls=1, backend="eager"),
                      progress=False)
     finally:
@@ -202,7 +204,7 @@ def test_bench_reports_the_encoder_share(one_thread):
     torch.manual_seed(0)
     policy = DiffusionPolicy(image_config("unused.zarr")).eval()
     obs = torch.rand(4, 2, policy.cfg.model.obs_dim)
-    rows = bench(policy, [SamplerSpec("rti", rti_steps=(2, 1, 0))], batches=(1,), backend="eager", n_calls=5,
+    rows = bench(policy, [replace(SamplerSpec.paper(), rti_steps=(2, 1, 0))], batches=(1,), backend="eager", n_calls=5,
                  warmup=1, obs=obs)
     r = rows[0]
     assert r["encoder"] == "small_cnn" and r["nfe"] == 3

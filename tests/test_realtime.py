@@ -1,5 +1,6 @@
 """The fixed-rate executor: on time it is the synchronous closed loop; late predictions fall back to the old plan."""
 
+from dataclasses import replace
 import numpy as np
 import pytest
 import torch
@@ -7,9 +8,9 @@ import torch
 from conftest import tiny_policy
 from rtidp import RTIController
 from rtidp.control.realtime import RealTimeExecutor
-from rtidp.sampling.factory import RTI_DEFAULT, SamplerSpec
+from rtidp.sampling.factory import SamplerSpec
 
-ONE = SamplerSpec("rti", guess="renoise")  # one action per prediction
+ONE = replace(SamplerSpec.paper(), guess="renoise")  # one action per prediction
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -79,7 +80,7 @@ def test_late_predictions_replay_the_old_plan_and_shift_the_warm_start_by_what_r
 
 
 def test_a_chunk_of_actions_replans_when_it_runs_out(policy):
-    ctl = RTIController.from_policy(policy, RTI_DEFAULT, generator=torch.Generator().manual_seed(0))
+    ctl = RTIController.from_policy(policy, SamplerSpec.default(), generator=torch.Generator().manual_seed(0))
     assert ctl.n_action_steps == 8
     log = RealTimeExecutor(ctl, rate_hz=20).run([_Env()], [4], max_steps=17)
     assert log.predictions == 2  # new plans for ticks 8 and 16

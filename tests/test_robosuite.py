@@ -1,5 +1,7 @@
 """robosuite wrapper, scripted experts, demo collection and a 1-episode Lift evaluation (needs the robosuite extra)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -82,7 +84,7 @@ def test_one_episode_lift_evaluation_end_to_end(tmp_path, one_thread):
     cfg = lift_config(path)
     data = build_dataset(cfg)
     save_policy(tmp_path / "p.safetensors", tiny_policy(cfg, data.obs, data.action))
-    spec = SamplerSpec("rti", rti_steps=(3, 2, 1, 0), clip_factor=10.0, first_kind="ddim", num_inference_steps=5)
+    spec = dataclasses.replace(SamplerSpec.paper(), rti_steps=(3, 2, 1, 0), clip_factor=10.0, first_kind="ddim", num_inference_steps=5)
     s = evaluate(EvalConfig(checkpoint=str(tmp_path / "p.safetensors"), sampler=spec, n_episodes=1, max_steps=15,
                             n_action_steps=1, workers=1, warmup_calls=1), progress=False)
     assert s.n_episodes == 1 and s.episodes[0]["steps"] == 15 and s.max_steps == 15

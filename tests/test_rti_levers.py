@@ -1,5 +1,6 @@
 """The warm-start levers beyond the paper's: extrapolated tail, adaptive RTI, temporal ensembling."""
 
+from dataclasses import replace
 import math
 
 import pytest
@@ -75,15 +76,15 @@ def test_adaptive_settings_are_validated():
     with pytest.raises(ValueError, match="start above"):
         WarmStart(NoiseConfig(), (2, 1, 0), escalate=0.1, escalate_steps=(2, 0))
     with pytest.raises(ValueError, match="needs both"):
-        SamplerSpec("rti", escalate_steps=(10, 5, 0))
+        replace(SamplerSpec.paper(), escalate_steps=(10, 5, 0))
     with pytest.raises(ValueError, match="only apply to the rti sampler"):
         SamplerSpec("ddpm", ensemble=0.5)
     with pytest.raises(ValueError, match="non-negative"):
-        SamplerSpec("rti", ensemble=-1.0)
+        replace(SamplerSpec.paper(), ensemble=-1.0)
 
 
 def test_levers_round_trip_through_rows_files_and_reach_the_warm_start():
-    spec = SamplerSpec("rti", guess="renoise", tail="extrapolate", escalate=0.03, escalate_steps=(10, 5, 0), ensemble=0.5)
+    spec = replace(SamplerSpec.paper(), guess="renoise", tail="extrapolate", escalate=0.03, escalate_steps=(10, 5, 0), ensemble=0.5)
     row = Row("adaptive", spec, 1)
     back = row_from_json(row_to_json(row), "test")
     assert back == row and back.spec.escalate_steps == (10, 5, 0)
@@ -107,7 +108,8 @@ class _Chunks:
 
 def test_temporal_ensembling_averages_what_each_chunk_planned_for_this_step():
     decay = 0.5
-    ctl = RTIController(_eps, NoiseConfig(), n_obs_steps=2, horizon=6, action_dim=2, steps=None, ensemble=decay)
+    every = replace(SamplerSpec.paper(), refresh=1, ensemble=decay)  # refresh 1: every prediction a full denoise
+    ctl = RTIController(_eps, NoiseConfig(), n_obs_steps=2, horizon=6, action_dim=2, spec=every)
     ctl.full = _Chunks()
     obs = torch.zeros(2, 3)
     got = [ctl.select_action(obs)[0, 0].item() for _ in range(4)]
@@ -121,19 +123,19 @@ def test_temporal_ensembling_averages_what_each_chunk_planned_for_this_step():
     assert a[0, 0].item() == pytest.approx(100 * 5 + 1)
     assert a[1, 0].item() != pytest.approx(100 * 5 + 1)
     with pytest.raises(ValueError, match="one action per prediction"):
-        RTIController(_eps, NoiseConfig(), 2, 6, 2, steps=None, n_action_steps=2, ensemble=0.5)
+        RTIController(_eps, NoiseConfig(), 2, 6, 2, every, n_action_steps=2)
 
 
 def test_ensembled_discrete_dims_take_the_weighted_majority():
     policy = tiny_policy().eval()
-    ctl = RTIController.from_policy(policy, SamplerSpec("rti", ensemble=0.0))
+    ctl = RTIController.from_policy(policy, replace(SamplerSpec.paper(), ensemble=0.0))
     ctl.discrete_dims = (1,)
     acts = [ctl.select_action(torch.rand(2, 20) * 512) for _ in range(3)]
     assert all(set(a[:, 1].abs().tolist()) == {1.0} for a in acts)
 
 
 def test_refresh_runs_a_full_denoise_every_nth_prediction():
-    ctl = RTIController(_eps, NoiseConfig(num_train_timesteps=10), 2, 6, 2, steps=(2, 1, 0), refresh=3)
+    ctl = RTIController(_eps, NoiseConfig(num_train_timesteps=10), 2, 6, 2, replace(SamplerSpec.paper(), refresh=3))
     nfes = []
     for _ in range(7):
         ctl.select_action(torch.zeros(2, 3))
@@ -148,26 +150,26 @@ def test_steps_file_carries_the_method_and_the_cli_uses_it(tmp_path):
     import json
 
     from rtidp.cli import build_parser, sampler_spec
-    from rtidp.theory.tune import StepsFileError, load_method
+    from rtidp.sampling.specfile import StepsFileError, load_method
 
     f = tmp_path / "steps.json"
     f.write_text(json.dumps({"rti_steps": [4, 2, 0], "num_train_timesteps": 100, "n_action_steps": 2,
                              "sampler": {"guess": "renoise", "ensemble": 0.5, "escalate": 0.03, "escalate_steps": [10, 5, 0]}}))
     args = build_parser().parse_args(["eval", "--sampler", "rti", "--rti-steps-file", str(f), "--ensemble", "0.2"])
-    spec = sampler_spec(args)
+    spec, n = sampler_spec(args)
     assert spec.rti_steps == (4, 2, 0) and spec.guess == "renoise" and spec.escalate_steps == (10, 5, 0)
     assert spec.ensemble == 0.2  # the command line wins over the file
-    assert args.file_n_action_steps == 2
-    old = tmp_path / "old.json"  # made before methods were stored: the paper's raw guess
+    assert n == 2
+    old = tmp_path / "old.json"  # made before methods were stored: the paper's raw guess, one action
     old.write_text(json.dumps({"rti_steps": [2, 1, 0]}))
-    assert load_method(old) == {"guess": "raw"}
-    assert sampler_spec(build_parser().parse_args(["eval", "--sampler", "rti", "--rti-steps-file", str(old)])).guess == "raw"
-    # nothing said: the project's default; a step list alone: the paper's RTI over it (raw guess, one action)
-    from rtidp.sampling.factory import RTI_DEFAULT
-
-    assert sampler_spec(build_parser().parse_args(["eval", "--sampler", "rti"])) == RTI_DEFAULT
-    paper = sampler_spec(build_parser().parse_args(["eval", "--sampler", "rti", "--rti-steps", "2,1,0"]))
-    assert paper.guess == "raw" and paper.execute == "one" and paper.refresh is None
+    assert load_method(old) == {"guess": "raw", "execute": "one"}
+    spec, _ = sampler_spec(build_parser().parse_args(["eval", "--sampler", "rti", "--rti-steps-file", str(old)]))
+    assert spec == SamplerSpec.paper()
+    # nothing said: the default preset; a step list changes only the steps; the paper's RTI is a preset
+    assert sampler_spec(build_parser().parse_args(["eval", "--sampler", "rti"]))[0] == SamplerSpec.default()
+    steps = sampler_spec(build_parser().parse_args(["eval", "--sampler", "rti", "--rti-steps", "2,1,0"]))[0]
+    assert steps == replace(SamplerSpec.default(), rti_steps=(2, 1, 0))
+    assert sampler_spec(build_parser().parse_args(["eval", "--sampler", "rti", "--preset", "paper"]))[0] == SamplerSpec.paper()
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"rti_steps": [2, 1, 0], "sampler": {"temperature": 2}}))
     with pytest.raises(StepsFileError, match="may hold only"):

@@ -1,3 +1,4 @@
+from dataclasses import replace
 import importlib.util
 import sys
 
@@ -5,6 +6,7 @@ import pytest
 import torch
 
 from conftest import tiny_config, tiny_policy
+from tolerances import assert_float32_close, layer_depth
 from rtidp.config import PolicyConfig
 from rtidp.evaluate.bench import COLUMNS, bench, format_bench
 from rtidp.model.policy import DiffusionPolicy
@@ -14,6 +16,17 @@ from rtidp.sampling.full import FullSampler
 
 HAVE_ORT = importlib.util.find_spec("onnxruntime") is not None
 FAST = ("jit", "jit-opt", pytest.param("onnx", marks=pytest.mark.skipif(not HAVE_ORT, reason="onnxruntime missing")))
+SAME_KERNELS = ("jit",)
+"""Backends that run eager's own ATen kernels in eager's order (trace + freeze): bit-identical to eager. jit-opt
+(oneDNN's prepacked convolutions) and onnx (ONNX Runtime's kernels) round differently: within float32 rounding of
+the network's layers (tests/tolerances.py)."""
+
+
+def _assert_as_eager(out, ref, backend, policy, n_calls=1, what=""):
+    if backend in SAME_KERNELS:
+        assert torch.equal(out, ref), f"{what}: {backend} differs from eager by {(out - ref).abs().max().item():.3g}"
+    else:
+        assert_float32_close(out, ref, n_calls * layer_depth(policy.model), what=f"{backend} {what}")
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -39,7 +52,13 @@ def real_shape():
 def test_backend_matches_eager_at_any_batch(backend, which, request):
     policy = request.getfixturevalue(which)
     fn = make_eps(policy, backend, batch_sizes=(1, 4))
-    assert max_abs_diff(fn, policy, (1, 2, 7), seed=3) <= 1e-5
+    g, k = torch.Generator().manual_seed(3), policy.cfg.noise.num_train_timesteps
+    with torch.inference_mode():  # the inputs of rtidp.model.runtime.max_abs_diff, compared case by case
+        for b in (1, 2, 7):
+            x = torch.randn((b, policy.horizon, policy.sample_dim), generator=g)
+            cond = torch.rand((b, policy.global_cond_dim), generator=g) * 2 - 1
+            for t in (torch.tensor(k - 1), torch.randint(0, k, (b,), generator=g)):
+                _assert_as_eager(fn(x, t, cond), policy.eps(x, t, cond), backend, policy, what=f"batch {b}")
 
 
 @pytest.mark.parametrize("backend", FAST)
@@ -49,7 +68,7 @@ def test_timestep_forms_and_shapes_as_eager(tiny, backend):
     for t in (7, torch.tensor(7), torch.tensor([7]), torch.tensor([1, 50, 99]), torch.tensor(7.5)):
         out = fn(x, t, cond)
         assert out.shape == (3, 32, 2) and out.dtype == torch.float32
-        assert (out - tiny.eps(x, t, cond)).abs().max() <= 1e-5
+        _assert_as_eager(out, tiny.eps(x, t, cond), backend, tiny, what=f"t={t}")
     with pytest.raises(RuntimeError):
         fn(x, torch.tensor([1, 2]), cond)
 
@@ -63,7 +82,7 @@ def test_ddim_sample_matches_eager(tiny, backend):
     def run(eps):
         return sampler.sample(eps, cond, (2, 16, 2), torch.Generator().manual_seed(1))
 
-    assert (run(fn) - run(tiny.eps)).abs().max() <= 1e-4
+    _assert_as_eager(run(fn), run(tiny.eps), backend, tiny, n_calls=3, what="DDIM-3 chunk")
 
 
 def test_policy_predicts_through_backend(tiny):
@@ -93,7 +112,7 @@ def test_mismatch_and_missing_onnxruntime_are_clear(tiny, monkeypatch):
 
 
 def test_bench_rows(tiny):
-    specs = [SamplerSpec("ddim", 4), SamplerSpec("rti", rti_steps=(2, 1, 0), num_inference_steps=5)]
+    specs = [SamplerSpec("ddim", 4), replace(SamplerSpec.paper(), rti_steps=(2, 1, 0), num_inference_steps=5)]
     rows = bench(tiny, specs, batches=(1, 2), backend="jit", n_calls=5, warmup=1)
     assert [(r["sampler"], r["batch"]) for r in rows] == [(s.label, b) for b in (1, 2) for s in specs]
     for r in rows:

@@ -10,6 +10,7 @@ import torch
 from diffusers import DDPMScheduler
 
 from conftest import started_from_tiny_dp, tiny_config, tiny_policy
+from tolerances import assert_float32_close, layer_depth
 from rtidp.config import ConfigError, DataConfig, NoiseConfig, PolicyConfig
 from rtidp.control.controller import RTIController
 from rtidp.data.dataset import WindowDataset
@@ -114,8 +115,9 @@ def test_refill_shifts_by_a_chunk_and_appends_noise():
 def test_sdp_network_from_dp_weights_is_the_dp_at_uniform_levels():
     dp, sdp, x, cond = started_from_tiny_dp(sdp_config(), 3)
     t = torch.tensor([3, 40, 99])
-    with torch.no_grad():
-        assert torch.allclose(sdp.eps(x, t[:, None].expand(3, 20), cond), dp.eps(x, t, cond), atol=1e-5)
+    with torch.no_grad():  # the same function through layers of other shapes (the flattened time embedding)
+        ref = dp.eps(x, t, cond)
+        assert_float32_close(sdp.eps(x, t[:, None].expand(3, 20), cond), ref, layer_depth(sdp.model), what="SDP at uniform levels")
     assert torch.equal(sdp.obs_normalizer.scale, dp.obs_normalizer.scale)
 
 
@@ -138,7 +140,7 @@ def test_sdp_trains_and_refuses_other_samplers(tmp_path):
     a = ctl.select_action(base.obs[:2])
     assert a.shape == (2, 2) and torch.isfinite(a).all()
     with pytest.raises(ValueError, match="does not run SDP policies"):
-        RTIController.from_policy(policy, SamplerSpec("rti"))
+        RTIController.from_policy(policy, SamplerSpec.paper())
     with pytest.raises(ConfigError, match="at least two chunks"):
         PolicyConfig(method="sdp")  # horizon 16 holds one chunk of 8 after the observed step
 
@@ -156,8 +158,11 @@ FIXTURE = Path(__file__).parent / "fixtures" / "baselines" / "sdp_unet.safetenso
 
 def test_network_and_step_reproduce_the_authors_code():
     """Goldens from Streaming Diffusion Policy's own ConditionalUnet1D (tedi) and DDPMTEDiScheduler
-    (scripts/fixtures/make_sdp_network_fixture.py): its state dict loads one to one; the scheduler's outputs are
-    bit-identical, the network's equal to float rounding (the goldens were made at another thread count)."""
+    (scripts/fixtures/make_sdp_network_fixture.py, another machine and torch build): its state dict loads one to one;
+    the outputs agree to float32 rounding (tests/tolerances.py). The network through its layers; the scheduler's
+    step and add_noise are the authors' formulas operation for operation (its code, run here, gives rtidp's outputs
+    bit for bit), so only what IEEE arithmetic leaves open may differ: the golden machine's `** 0.5` (not the
+    correctly rounded sqrt: its level-0 value is exp(0.5 log a)) and, for the step, the normal draw."""
     from safetensors.torch import load_file
 
     from rtidp.model.unet1d import ConditionalUnet1D
@@ -166,11 +171,15 @@ def test_network_and_step_reproduce_the_authors_code():
     net = ConditionalUnet1D(2, 40, 16, (16, 32), 5, 8, True, time_cond="per_position", horizon=20).eval()
     net.load_state_dict({k[6:]: v for k, v in f.items() if k.startswith("model/")}, strict=True)
     with torch.no_grad():
-        assert torch.allclose(net(f["in/sample"], f["in/levels"], f["in/global_cond"]), f["out/eps"], rtol=0, atol=1e-6)
+        out = net(f["in/sample"], f["in/levels"], f["in/global_cond"])
+    assert_float32_close(out, f["out/eps"], layer_depth(net), what="network")
     step = PositionDDPM(NoiseConfig())
     noise = torch.randn(f["in/sample"].shape, generator=torch.Generator().manual_seed(2))
-    assert torch.equal(step.step(f["out/eps"], f["in/step_levels"], f["in/sample"], noise), f["out/step"])
-    assert torch.equal(step.add_noise(f["in/sample"], f["in/noise"], f["in/levels"]), f["out/add_noise"])
+    # step: 5 powers (sqrt(1 - a), sqrt(a), sqrt(a_prev), sqrt(alpha), the std) and the draw; add_noise: 2 powers
+    assert_float32_close(step.step(f["out/eps"], f["in/step_levels"], f["in/sample"], noise), f["out/step"], 6,
+                         what="step")
+    assert_float32_close(step.add_noise(f["in/sample"], f["in/noise"], f["in/levels"]), f["out/add_noise"], 2,
+                         what="add_noise")
 
 
 def test_sdp_refuses_what_it_cannot_run():
@@ -178,7 +187,7 @@ def test_sdp_refuses_what_it_cannot_run():
     with pytest.raises(ValueError, match="n_action_steps must be 8"):
         RTIController.from_policy(policy, SamplerSpec("sdp"), n_action_steps=1)
     with pytest.raises(ValueError, match="num_inference_steps does not apply"):
-        SamplerSpec("sdp", num_inference_steps=10)
+        RTIController.from_policy(policy, SamplerSpec("sdp", num_inference_steps=10))
     from rtidp.deploy.export import export_policy
     from rtidp.evaluate.sensitivity import observation_sensitivity
     from rtidp.theory.tune import tune_k
@@ -186,6 +195,6 @@ def test_sdp_refuses_what_it_cannot_run():
     with pytest.raises(ValueError, match="does not run SDP policies"):
         export_policy(policy, "unused-dir")
     with pytest.raises(ValueError, match="does not run SDP policies"):
-        observation_sensitivity(policy, SamplerSpec("rti"))
-    with pytest.raises(ValueError, match="tune-k picks RTI's K' for DP policies"):
+        observation_sensitivity(policy, SamplerSpec.paper())
+    with pytest.raises(ValueError, match="does not run SDP policies"):
         tune_k(policy, None, 1.0)  # type: ignore[arg-type]

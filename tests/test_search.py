@@ -13,16 +13,16 @@ from rtidp.evaluate.rollout import EvalConfig
 from rtidp.evaluate.search import (DEFAULT_CANDIDATES, SearchSettings, cached_candidates, format_search,
                                    parse_candidates, save_search, search_steps)
 from rtidp.sampling.factory import SamplerSpec
-from rtidp.theory.tune import load_steps
+from rtidp.sampling.specfile import load_spec, load_steps
 
 LISTS = ((0,), (1, 0), (2, 1, 0), (4, 3, 2, 1, 0), (6, 5, 4, 3, 2, 1, 0))
 
 
-def summary(success: float, nfe: float, steps: int = 40) -> EvalSummary:
+def summary(success: float, nfe: float, steps: int = 40, n_action_steps: int | None = None) -> EvalSummary:
     """An EvalSummary with just the figures the search reads."""
     required = {f.name: None for f in dataclasses.fields(EvalSummary)
                 if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
-    return EvalSummary(**{**required, "success_rate": success, "nfe_per_prediction": nfe,
+    return EvalSummary(**{**required, "success_rate": success, "nfe_per_prediction": nfe, "n_action_steps": n_action_steps,
                           "episodes": [{"steps": steps}], "eval_wall_time_s": 1.0})
 
 
@@ -35,10 +35,10 @@ class FakeEvaluator:
     def __call__(self, cfg: EvalConfig) -> EvalSummary:
         self.calls.append(cfg)
         if cfg.sampler.kind == "ddpm":
-            assert cfg.n_action_steps == 8
-            return summary(self.dp, 100.0)
+            assert cfg.n_action_steps is None  # the policy's own chunk, as evaluate resolves it (8 here)
+            return summary(self.dp, 100.0, n_action_steps=8)
         steps = tuple(cfg.sampler.rti_steps)
-        return summary(self.rti[steps], float(len(steps)))
+        return summary(self.rti[steps], float(len(steps)), n_action_steps=cfg.n_action_steps or 8)
 
     def rti_calls(self) -> list[tuple[int, ...]]:
         return [tuple(c.sampler.rti_steps) for c in self.calls if c.sampler.kind == "rti"]
@@ -111,8 +111,8 @@ def test_resumes_from_the_cache_without_re_evaluating(ckpt, tmp_path):
     again = search_steps(settings(ckpt, store), third)
     assert third.calls == [] and again.chosen == res.chosen and all(e.from_cache for e in again.evaluated)
     assert [e.steps for e in cached_candidates(settings(ckpt, store))] == [(0,), (1, 0), (2, 1, 0)]
-    # the key is scripts/robomimic_compare.py's, so its caches resume too
-    key = eval_key(ckpt, SamplerSpec("rti", rti_steps=(2, 1, 0)).to_dict(), 1, 10, 7, None)
+    # the key is eval_key's (scripts/robomimic_compare.py's too): the spec searched and the action count asked for
+    key = eval_key(ckpt, dataclasses.replace(SamplerSpec.default(), rti_steps=(2, 1, 0)).to_dict(), None, 10, 7, None)
     assert EvalCache(store).get(key)["success_rate"] == 0.86
     # another checkpoint content, another key: nothing is reused
     (tmp_path / "policy.safetensors").write_bytes(b"other weights")
@@ -156,6 +156,7 @@ def test_saved_result_is_a_steps_file(ckpt, tmp_path):
     out = tmp_path / "steps.json"
     save_search(res, out, num_train_timesteps=100)
     assert load_steps(out) == list(res.chosen)
+    assert load_spec(out) == (dataclasses.replace(SamplerSpec.default(), rti_steps=res.chosen), 8)  # only the steps searched
     data = json.loads(out.read_text())
     assert data["num_train_timesteps"] == 100 and data["met"] is True and len(data["evaluated"]) == 2
 
@@ -174,12 +175,12 @@ def test_cli_search_steps_end_to_end(tmp_path, capsys, one_thread):
     assert main(argv) == 0
     assert load_steps(out) == [0]  # tolerance 1: every list meets, the smallest wins
     data = json.loads(out.read_text())
-    assert data["clip_factor"] is None and data["dp"]["n_action_steps"] == 8
+    assert data["clip_factor"] is None and data["dp"]["n_action_steps"] == 8 and data["n_action_steps"] == 8
     assert len(cache.read_text().splitlines()) == 2  # DP and [0]
     assert main(argv) == 0  # all from the cache now
     assert "(cached)" in capsys.readouterr().out
     eval_args = build_parser().parse_args(["eval", "--checkpoint", str(ckpt), "--sampler", "rti", "--rti-steps-file", str(out)])
-    assert sampler_spec(eval_args).rti_steps == (0,)  # what `rtidp eval` runs with this file
+    assert sampler_spec(eval_args) == (dataclasses.replace(SamplerSpec.default(), rti_steps=(0,)), 8)  # what eval runs
 
 
 def test_cli_search_steps_checks_arguments_first(tmp_path, capsys):

@@ -13,9 +13,10 @@ import torch
 from conftest import synthetic_dataset, tiny_config
 from rtidp.config import NoiseConfig
 from rtidp.model.policy import DiffusionPolicy
+from rtidp.sampling.factory import SamplerSpec
+from rtidp.sampling.specfile import StepsFileError, load_method, load_spec, load_steps
 from rtidp.theory import (
     KRow,
-    StepsFileError,
     TuneResult,
     choose_k,
     consecutive_pairs,
@@ -24,7 +25,6 @@ from rtidp.theory import (
     estimate_lipschitz,
     format_table,
     jacobian_norms,
-    load_method, load_steps,
     save_steps,
     step_factors,
     tune_k,
@@ -157,7 +157,7 @@ def test_steps_file_round_trip(tmp_path) -> None:
         ('{"rti_steps": [2, 1]}', "end at 0"),
         ('{"rti_steps": [true, 0]}', "rti_steps"),
         ('{"rti_steps": [120, 0], "num_train_timesteps": 100}', r"\[0, 100\)"),
-        ("[2, 1, 0]", "rti_steps"),
+        ("[2, 1, 0]", "JSON object"),
     ],
 )
 def test_malformed_steps_file_is_a_clear_error(tmp_path, text, match) -> None:
@@ -173,7 +173,8 @@ def test_tune_k_runs_on_a_tiny_policy(tmp_path) -> None:
     ds = synthetic_dataset()
     policy = DiffusionPolicy(dataclasses.replace(tiny_config(), noise=NoiseConfig(num_train_timesteps=10)))
     policy.set_normalizers(ds.obs, ds.action)
-    res = tune_k(policy, ds, tolerance=1.0, candidates=[0, 1, 3], n_pairs=4, n_iter=2, n_lipschitz=2)
+    res = tune_k(policy, ds, tolerance=1.0, candidates=[0, 1, 3], n_pairs=4, n_iter=2, n_lipschitz=2,
+                 spec=SamplerSpec.paper())
     assert [r.k for r in res.table] == [0, 1, 3]
     assert res.rti_steps == list(range(res.k, -1, -1)) and res.k in (0, 1, 3)
     assert res.n_pairs == 4 and res.noise_floor > 0 and res.num_train_timesteps == 10
@@ -184,12 +185,15 @@ def test_tune_k_runs_on_a_tiny_policy(tmp_path) -> None:
     assert "*" in format_table(res)
     save_steps(res, tmp_path / "k.json")
     assert load_steps(tmp_path / "k.json") == res.rti_steps
-    again = tune_k(policy, ds, tolerance=1.0, candidates=[0, 1, 3], n_pairs=4, n_iter=2, n_lipschitz=2)
+    again = tune_k(policy, ds, tolerance=1.0, candidates=[0, 1, 3], n_pairs=4, n_iter=2, n_lipschitz=2,
+                   spec=SamplerSpec.paper())
     assert again.table == res.table  # seeded: the same table twice
-    assert load_method(tmp_path / "k.json") == {"guess": "raw", "tail": "repeat"}
-    # the re-noised warm start: same guess and contraction figures, another empirical error wherever K' > 0
-    rn = tune_k(policy, ds, tolerance=1.0, candidates=[0, 1, 3], n_pairs=4, n_iter=2, n_lipschitz=2, guess="renoise")
+    assert load_spec(tmp_path / "k.json") == (dataclasses.replace(SamplerSpec.paper(), rti_steps=tuple(res.rti_steps)), None)
+    # nothing said: the default preset's re-noised warm start; same guess and contraction figures, another
+    # empirical error wherever K' > 0; the file runs that warm start with the chosen list, one action per prediction
+    rn = tune_k(policy, ds, tolerance=1.0, candidates=[0, 1, 3], n_pairs=4, n_iter=2, n_lipschitz=2)
     assert rn.table[0] == res.table[0] and rn.table[2].start_gap == res.table[2].start_gap
     assert rn.table[2].empirical_error != res.table[2].empirical_error
     save_steps(rn, tmp_path / "rn.json")
-    assert load_method(tmp_path / "rn.json")["guess"] == "renoise"
+    want = dataclasses.replace(SamplerSpec.default(), rti_steps=tuple(rn.rti_steps), execute="one")
+    assert load_spec(tmp_path / "rn.json") == (want, None) and load_method(tmp_path / "rn.json")["guess"] == "renoise"

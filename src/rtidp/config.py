@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
+
+from rtidp.validate import is_int, is_number
 
 PUSHT_ZARR_ENV = "RTIDP_PUSHT_ZARR"  # the Push-T replay buffer used when a config names no data.path
 DATA_ROOT_ENV = "RTIDP_DATA_ROOT"  # a second folder relative data.path values are looked up in
@@ -18,24 +19,17 @@ class ConfigError(ValueError):
     """A configuration file or dictionary has a missing, unknown or ill-typed field."""
 
 
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_num(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _require(ok: bool, field_name: str, rule: str, value: Any) -> None:
+def require(ok: bool, field_name: str, rule: str, value: Any) -> None:
+    """Raise ConfigError naming the field and its rule unless ok."""
     if not ok:
         raise ConfigError(f"{field_name} {rule}, got {value!r}")
 
 
-def _int_at_least(obj: Any, section: str, name: str, low: int, optional: bool = False) -> None:
+def int_at_least(obj: Any, section: str, name: str, low: int, optional: bool = False) -> None:
     v = getattr(obj, name)
     if optional and v is None:
         return
-    _require(_is_int(v) and v >= low, f"{section}.{name}", f"must be an integer >= {low}" + (" or null" if optional else ""), v)
+    require(is_int(v) and v >= low, f"{section}.{name}", f"must be an integer >= {low}" + (" or null" if optional else ""), v)
 
 
 def default_pusht_zarr() -> Path:
@@ -60,20 +54,28 @@ class DataConfig:
     max_train_episodes: int | None = None
     action_start: int | None = None  # first executed action in a chunk; None: n_obs_steps - 1 (DP, LeRobot)
     obs_index: tuple[int, ...] = ()  # environment obs columns in the network's order; (): as they come
+    obs_features: tuple[tuple[str, int], ...] = ()  # the network's inputs by name and width, in its order (LeRobot's
+    # "observation.state", ...): what a controller's dict observation is keyed by; (): flat observations only
 
     def __post_init__(self) -> None:
         for name, low in (("horizon", 1), ("n_obs_steps", 1), ("n_action_steps", 1), ("split_seed", 0)):
-            _int_at_least(self, "data", name, low)
-        _int_at_least(self, "data", "max_train_episodes", 1, optional=True)
-        _int_at_least(self, "data", "action_start", 0, optional=True)
-        _require(_is_num(self.val_ratio) and 0 <= self.val_ratio < 1, "data.val_ratio", "must be in [0, 1)", self.val_ratio)
-        _require(self.path is None or isinstance(self.path, str), "data.path", "must be a string or null", self.path)
-        _require(self.n_obs_steps <= self.horizon, "data.n_obs_steps", f"must be <= data.horizon ({self.horizon})", self.n_obs_steps)
+            int_at_least(self, "data", name, low)
+        int_at_least(self, "data", "max_train_episodes", 1, optional=True)
+        int_at_least(self, "data", "action_start", 0, optional=True)
+        require(is_number(self.val_ratio) and 0 <= self.val_ratio < 1, "data.val_ratio", "must be in [0, 1)", self.val_ratio)
+        require(self.path is None or isinstance(self.path, str), "data.path", "must be a string or null", self.path)
+        require(self.n_obs_steps <= self.horizon, "data.n_obs_steps", f"must be <= data.horizon ({self.horizon})", self.n_obs_steps)
         start = self.n_obs_steps - 1 if self.action_start is None else self.action_start
-        _require(start + self.n_action_steps <= self.horizon, "data.n_action_steps",
+        require(start + self.n_action_steps <= self.horizon, "data.n_action_steps",
                  f"must fit in the horizon after the first executed step {start} (at most {self.horizon - start})",
                  self.n_action_steps)
-        _require(all(_is_int(i) for i in self.obs_index) and sorted(self.obs_index) == list(range(len(self.obs_index))),
+        try:
+            self.obs_features = tuple((str(n), int(d)) for n, d in self.obs_features)
+        except (TypeError, ValueError):
+            raise ConfigError(f"data.obs_features must be [name, width] pairs, got {self.obs_features!r}") from None
+        require(all(d >= 1 for _, d in self.obs_features) and len({n for n, _ in self.obs_features}) == len(self.obs_features),
+                "data.obs_features", "must name distinct features of positive width", self.obs_features)
+        require(all(is_int(i) for i in self.obs_index) and sorted(self.obs_index) == list(range(len(self.obs_index))),
                  "data.obs_index", "must be a permutation of 0..n-1 (or empty)", self.obs_index)
 
     def resolved_path(self) -> Path:
@@ -103,15 +105,15 @@ class ModelConfig:
     def __post_init__(self) -> None:
         for name, low in (("obs_dim", 1), ("action_dim", 1), ("kernel_size", 1), ("n_groups", 1),
                           ("diffusion_step_embed_dim", 4)):
-            _int_at_least(self, "model", name, low)
-        _require(self.kernel_size % 2 == 1, "model.kernel_size", "must be odd (same-length convolutions)", self.kernel_size)
-        _require(self.diffusion_step_embed_dim % 2 == 0, "model.diffusion_step_embed_dim", "must be even", self.diffusion_step_embed_dim)
-        _require(len(self.down_dims) >= 1 and all(_is_int(d) and d >= 1 for d in self.down_dims), "model.down_dims",
+            int_at_least(self, "model", name, low)
+        require(self.kernel_size % 2 == 1, "model.kernel_size", "must be odd (same-length convolutions)", self.kernel_size)
+        require(self.diffusion_step_embed_dim % 2 == 0, "model.diffusion_step_embed_dim", "must be even", self.diffusion_step_embed_dim)
+        require(len(self.down_dims) >= 1 and all(is_int(d) and d >= 1 for d in self.down_dims), "model.down_dims",
                  "must be a non-empty list of positive integers", self.down_dims)
-        _require(_is_int(self.down_dims[0]) and self.down_dims[0] % 8 == 0, "model.down_dims",
+        require(is_int(self.down_dims[0]) and self.down_dims[0] % 8 == 0, "model.down_dims",
                  "must start with a multiple of 8 (the final conv block has 8 GroupNorm groups)", self.down_dims)
-        bad = [d for d in self.down_dims if _is_int(d) and d % self.n_groups]
-        _require(not bad, "model.down_dims", f"must all be divisible by model.n_groups ({self.n_groups}) for GroupNorm", self.down_dims)
+        bad = [d for d in self.down_dims if is_int(d) and d % self.n_groups]
+        require(not bad, "model.down_dims", f"must all be divisible by model.n_groups ({self.n_groups}) for GroupNorm", self.down_dims)
 
 
 @dataclass
@@ -132,17 +134,17 @@ class NoiseConfig:
     VARIANCE_TYPES = ("fixed_small", "fixed_small_log", "fixed_large", "fixed_large_log")
 
     def __post_init__(self) -> None:
-        _int_at_least(self, "noise", "num_train_timesteps", 1)
-        _require(_is_num(self.beta_start) and _is_num(self.beta_end) and 0 < self.beta_start < self.beta_end < 1,
+        int_at_least(self, "noise", "num_train_timesteps", 1)
+        require(is_number(self.beta_start) and is_number(self.beta_end) and 0 < self.beta_start < self.beta_end < 1,
                  "noise.beta_start/beta_end", "must satisfy 0 < beta_start < beta_end < 1", (self.beta_start, self.beta_end))
-        _require(self.beta_schedule in self.BETA_SCHEDULES, "noise.beta_schedule", f"must be one of {self.BETA_SCHEDULES}", self.beta_schedule)
-        _require(self.variance_type in self.VARIANCE_TYPES, "noise.variance_type", f"must be one of {self.VARIANCE_TYPES}", self.variance_type)
-        _require(self.prediction_type == "epsilon", "noise.prediction_type",
+        require(self.beta_schedule in self.BETA_SCHEDULES, "noise.beta_schedule", f"must be one of {self.BETA_SCHEDULES}", self.beta_schedule)
+        require(self.variance_type in self.VARIANCE_TYPES, "noise.variance_type", f"must be one of {self.VARIANCE_TYPES}", self.variance_type)
+        require(self.prediction_type == "epsilon", "noise.prediction_type",
                  "must be 'epsilon' (rtidp trains and warm-starts epsilon-prediction networks)", self.prediction_type)
-        _require(_is_num(self.clip_sample_range) and self.clip_sample_range > 0, "noise.clip_sample_range", "must be > 0", self.clip_sample_range)
-        _int_at_least(self, "noise", "num_inference_steps", 1, optional=True)
+        require(is_number(self.clip_sample_range) and self.clip_sample_range > 0, "noise.clip_sample_range", "must be > 0", self.clip_sample_range)
+        int_at_least(self, "noise", "num_inference_steps", 1, optional=True)
         if self.num_inference_steps is not None:
-            _require(self.num_inference_steps <= self.num_train_timesteps, "noise.num_inference_steps",
+            require(self.num_inference_steps <= self.num_train_timesteps, "noise.num_inference_steps",
                      f"must be <= noise.num_train_timesteps ({self.num_train_timesteps})", self.num_inference_steps)
 
 
@@ -151,13 +153,15 @@ class DiscreteConfig:
     """Discrete action dimensions (e.g. a gripper) and, for the 'scale' strategy, the training factor."""
 
     dims: tuple[int, ...] = ()
-    scale_factor: float | None = None  # None: train on raw values (use the sampler's 'clip' if warm-starting)
+    scale_factor: float | None = None  # None: train on raw values (RTI then clips the guess, see clip_factor)
+    clip_factor: float | None = None  # RTI-clip's factor for this policy's raw discrete dims (None: the study's 10)
 
     def __post_init__(self) -> None:
-        _require(all(_is_int(d) for d in self.dims) and len(set(self.dims)) == len(self.dims), "discrete.dims",
+        require(all(is_int(d) for d in self.dims) and len(set(self.dims)) == len(self.dims), "discrete.dims",
                  "must be distinct integers", self.dims)
-        _require(self.scale_factor is None or (_is_num(self.scale_factor) and self.scale_factor > 0),
-                 "discrete.scale_factor", "must be a positive number or null", self.scale_factor)
+        for name in ("scale_factor", "clip_factor"):
+            v = getattr(self, name)
+            require(v is None or (is_number(v) and v > 0), f"discrete.{name}", "must be a positive number or null", v)
 
 
 @dataclass
@@ -184,14 +188,14 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name, low in (("batch_size", 1), ("warmup_steps", 0), ("max_steps", 1), ("val_every", 1), ("val_batches", 1),
                           ("checkpoint_every", 1), ("snapshot_every", 0), ("seed", 0), ("num_threads", 1)):
-            _int_at_least(self, "train", name, low)
-        _require(_is_num(self.lr) and self.lr > 0, "train.lr", "must be a positive finite number", self.lr)
-        _require(_is_num(self.eps) and self.eps > 0, "train.eps", "must be a positive finite number", self.eps)
-        _require(_is_num(self.weight_decay) and self.weight_decay >= 0, "train.weight_decay", "must be >= 0", self.weight_decay)
-        _require(len(self.betas) == 2 and all(_is_num(b) and 0 <= b < 1 for b in self.betas), "train.betas",
+            int_at_least(self, "train", name, low)
+        require(is_number(self.lr) and self.lr > 0, "train.lr", "must be a positive finite number", self.lr)
+        require(is_number(self.eps) and self.eps > 0, "train.eps", "must be a positive finite number", self.eps)
+        require(is_number(self.weight_decay) and self.weight_decay >= 0, "train.weight_decay", "must be >= 0", self.weight_decay)
+        require(len(self.betas) == 2 and all(is_number(b) and 0 <= b < 1 for b in self.betas), "train.betas",
                  "must be two numbers in [0, 1)", self.betas)
-        _require(_is_num(self.ema_power) and self.ema_power > 0, "train.ema_power", "must be > 0", self.ema_power)
-        _require(_is_num(self.ema_max_decay) and 0 <= self.ema_max_decay < 1, "train.ema_max_decay", "must be in [0, 1)", self.ema_max_decay)
+        require(is_number(self.ema_power) and self.ema_power > 0, "train.ema_power", "must be > 0", self.ema_power)
+        require(is_number(self.ema_max_decay) and 0 <= self.ema_max_decay < 1, "train.ema_max_decay", "must be in [0, 1)", self.ema_max_decay)
 
 
 ENCODERS = ("small_cnn", "resnet18_gn")
@@ -211,14 +215,14 @@ class VisionConfig:
     width: int = 32  # small_cnn's channel width
 
     def __post_init__(self) -> None:
-        _require(self.encoder is None or self.encoder in ENCODERS, "vision.encoder", f"must be one of {ENCODERS} or null",
+        require(self.encoder is None or self.encoder in ENCODERS, "vision.encoder", f"must be one of {ENCODERS} or null",
                  self.encoder)
         for name, low in (("lowdim_dim", 0), ("crop", 8), ("feature_dim", 1), ("width", 16)):
-            _int_at_least(self, "vision", name, low)
-        _require(len(self.image_shape) == 3 and all(_is_int(d) and d >= 1 for d in self.image_shape) and self.image_shape[0] == 3,
+            int_at_least(self, "vision", name, low)
+        require(len(self.image_shape) == 3 and all(is_int(d) and d >= 1 for d in self.image_shape) and self.image_shape[0] == 3,
                  "vision.image_shape", "must be (3, H, W)", self.image_shape)
-        _require(self.crop <= min(self.image_shape[1:]), "vision.crop", f"must fit in the image {self.image_shape[1:]}", self.crop)
-        _require(self.width % 16 == 0, "vision.width", "must be a multiple of 16 (GroupNorm groups of 16 channels)", self.width)
+        require(self.crop <= min(self.image_shape[1:]), "vision.crop", f"must fit in the image {self.image_shape[1:]}", self.crop)
+        require(self.width % 16 == 0, "vision.width", "must be a multiple of 16 (GroupNorm groups of 16 channels)", self.width)
 
     @property
     def image_dim(self) -> int:
@@ -226,45 +230,14 @@ class VisionConfig:
         return c * h * w
 
 
-METHODS = ("dp", "sdp", "cp")
-"""dp: Diffusion Policy (DDPM, one diffusion step per chunk); sdp: Streaming Diffusion Policy (per-position noise
-levels rising along the horizon); cp: Consistency Policy (a consistency-trajectory student of a DP teacher)."""
+KIND_SECTIONS: dict[str, type | None] = {}
+"""Policy kind (PolicyConfig.method) -> the dataclass of its config section (None: it has none). Filled by
+rtidp.kinds, which `import rtidp` loads, so every built-in kind is known wherever a config is read."""
 
 
-@dataclass
-class StreamingConfig:
-    """Streaming Diffusion Policy's training mixture (Hoeg et al. 2024; their code's Push-T values): per batch,
-    with probability `constant_weight` one uniform level per sample (as DP), else chunk-wise rising levels."""
-
-    constant_weight: float = 0.2
-    chunk_weight: float = 0.8
-
-    def __post_init__(self) -> None:
-        for name in ("constant_weight", "chunk_weight"):
-            v = getattr(self, name)
-            _require(_is_num(v) and 0 <= v <= 1, f"sdp.{name}", "must be in [0, 1]", v)
-        _require(abs(self.constant_weight + self.chunk_weight - 1) < 1e-9, "sdp.chunk_weight",
-                 "must sum to 1 with sdp.constant_weight", self.chunk_weight)
-
-
-@dataclass
-class ConsistencyConfig:
-    """Consistency Policy's distillation (Prasad et al. 2024, CTM): the teacher policy file (a DP checkpoint; its
-    DDPM levels are the student's time grid), the teacher's ODE solver between adjacent levels, the DSM loss weight
-    and the default multi-step chain (levels the 1-step output is re-noised to and mapped to 0 from again)."""
-
-    teacher: str | None = None
-    solver: str = "euler"
-    dsm_weight: float = 1.0
-    grid_stride: int = 5
-    chain: tuple[int, ...] = (99, 94, 44)  # sigma 2029 (pure noise), 12.0, 0.87: CP's bins 0, 27, 54 of its 80-bin grid, on a stride-5 grid
-
-    def __post_init__(self) -> None:
-        _require(self.solver in ("heun", "euler"), "cp.solver", "must be 'heun' or 'euler'", self.solver)
-        _int_at_least(self, "cp", "grid_stride", 1)
-        _require(_is_num(self.dsm_weight) and self.dsm_weight >= 0, "cp.dsm_weight", "must be >= 0", self.dsm_weight)
-        _require(len(self.chain) >= 1 and all(_is_int(k) and k >= 0 for k in self.chain), "cp.chain",
-                 "must be a non-empty list of non-negative timesteps", self.chain)
+def register_section(method: str, section: type | None) -> None:
+    """Make `method` a known policy kind whose files hold `section` under the key `method`."""
+    KIND_SECTIONS[method] = section
 
 
 @dataclass
@@ -278,9 +251,8 @@ class PolicyConfig:
     discrete: DiscreteConfig = field(default_factory=DiscreteConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     method: str = "dp"
-    sdp: StreamingConfig = field(default_factory=StreamingConfig)
-    cp: ConsistencyConfig = field(default_factory=ConsistencyConfig)
     vision: VisionConfig = field(default_factory=VisionConfig)
+    section: Any = None  # the kind's own settings (rtidp.kinds; None: its defaults, or a kind without a section)
 
     @property
     def cond_dim_per_step(self) -> int:
@@ -289,38 +261,59 @@ class PolicyConfig:
         return self.model.obs_dim if v.encoder is None else v.lowdim_dim + v.feature_dim
 
     def __post_init__(self) -> None:
-        _require(isinstance(self.task, str) and bool(self.task), "task", "must be a non-empty string", self.task)
-        _require(self.method in METHODS, "method", f"must be one of {METHODS}", self.method)
-        if self.method == "sdp":
-            chunks = (self.data.horizon - (self.data.n_obs_steps - 1)) // self.data.n_action_steps
-            _require(chunks >= 2, "data.horizon", "must hold at least two chunks of n_action_steps after the To - 1 "
-                     "observed steps for SDP (Push-T: 20 with To 2, Ta 8)", self.data.horizon)
-        top = self.noise.num_train_timesteps - 1
-        _require(self.method != "cp" or (self.cp.chain[0] == top and all(a > b for a, b in zip(self.cp.chain, self.cp.chain[1:]))),
-                 "cp.chain", f"must start at the top level {top} (pure noise) and decrease", self.cp.chain)
-        _require(self.method == "dp" or self.model.obs_as_global_cond, "model.obs_as_global_cond",
-                 "must be true for SDP and CP policies (obs inpainting is DP's only)", self.model.obs_as_global_cond)
+        require(isinstance(self.task, str) and bool(self.task), "task", "must be a non-empty string", self.task)
+        require(self.method in KIND_SECTIONS, "method", f"must be one of {tuple(KIND_SECTIONS)}", self.method)
+        section = KIND_SECTIONS[self.method]
+        if section is None:
+            require(self.section is None, "section", f"must be null for a {self.method} policy", self.section)
+        elif self.section is None:
+            self.section = section()
+        else:
+            require(isinstance(self.section, section), self.method, f"must be a {section.__name__}", self.section)
         levels = len(self.model.down_dims) - 1
-        _require(self.data.horizon % (2 ** levels) == 0, "data.horizon",
+        require(self.data.horizon % (2 ** levels) == 0, "data.horizon",
                  f"must be divisible by {2 ** levels} (the U-Net halves it {levels} times for {len(self.model.down_dims)} down_dims)",
                  self.data.horizon)
-        _require(all(-self.model.action_dim <= d < self.model.action_dim for d in self.discrete.dims), "discrete.dims",
+        require(all(-self.model.action_dim <= d < self.model.action_dim for d in self.discrete.dims), "discrete.dims",
                  f"must index the {self.model.action_dim} action dims", self.discrete.dims)
         if self.vision.encoder is not None:
             v = self.vision
-            _require(self.model.obs_dim == v.lowdim_dim + v.image_dim, "model.obs_dim",
+            require(self.model.obs_dim == v.lowdim_dim + v.image_dim, "model.obs_dim",
                      f"must be vision.lowdim_dim + the image's C*H*W ({v.lowdim_dim + v.image_dim}) for an image policy",
                      self.model.obs_dim)
-            _require(self.model.obs_as_global_cond and not self.data.obs_index, "vision.encoder",
+            require(self.model.obs_as_global_cond and not self.data.obs_index, "vision.encoder",
                      "needs model.obs_as_global_cond true and no data.obs_index", self.vision.encoder)
-        _require(not self.data.obs_index or len(self.data.obs_index) == self.model.obs_dim, "data.obs_index",
+        require(not self.data.obs_index or len(self.data.obs_index) == self.model.obs_dim, "data.obs_index",
                  f"must reorder all model.obs_dim ({self.model.obs_dim}) columns", self.data.obs_index)
+        require(not self.data.obs_features or sum(d for _, d in self.data.obs_features) == self.model.obs_dim,
+                "data.obs_features", f"must add up to model.obs_dim ({self.model.obs_dim})", self.data.obs_features)
+        check = getattr(self.section, "check_policy", None)
+        if check is not None:
+            check(self)  # the kind's own rules across sections (rtidp.kinds)
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """The file form: the kind's section under the kind's own name, no other kind's."""
+        d = {f.name: dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v
+             for f in dataclasses.fields(self) if (v := getattr(self, f.name)) is not None or f.name != "section"}
+        section = d.pop("section", None)
+        if section is not None:
+            d[self.method] = section
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "PolicyConfig":
+        """Read the file form; files from before kinds had sections of their own carry every kind's section
+        beside "method": only the policy's own kind's is kept."""
+        if not isinstance(d, dict):
+            raise ConfigError(f"config: expected an object, got {type(d).__name__}")
+        d = dict(d)
+        method = d.get("method", "dp")
+        raw = {k: d.pop(k) for k in list(d) if k in KIND_SECTIONS}
+        cfg_kind = KIND_SECTIONS.get(method) if isinstance(method, str) else None
+        if "section" in d:
+            raise ConfigError("config: unknown field(s) ['section']")
+        if cfg_kind is not None and method in raw:
+            d["section"] = _from_dict(cfg_kind, raw[method], f"config.{method}")
         return _from_dict(cls, d, "config")
 
     def save(self, path: str | Path) -> None:

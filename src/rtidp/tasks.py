@@ -48,3 +48,7 @@ def available_tasks() -> list[str]:
 def default_max_steps(task: str) -> int:
     """Diffusion Policy's episode cap for the task."""
     return PUSHT_MAX_STEPS if task in PUSHT_TASKS else task_spec(task).max_steps
+
+
+DP_STARTS, GYM_STARTS = "dp", "gym"  # Push-T's start states: Diffusion Policy's for each seed, or gym-pusht's own
+START_STATES = (DP_STARTS, GYM_STARTS)

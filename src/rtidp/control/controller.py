@@ -12,60 +12,49 @@ dtype than the observations'.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
 from diffusers import DDIMScheduler
 
-from rtidp.control.history import ObsWindow
+from rtidp.config import DiscreteConfig
+from rtidp.control.history import ObsWindow, flat_observation
 from rtidp.sampling.base import EpsFn
 from rtidp.sampling.discrete import snap
-from rtidp.sampling.full import FullSampler
 from rtidp.sampling.noise import Schedule
-from rtidp.sampling.rti import WarmStart
+from rtidp.validate import positive_int
 
 if TYPE_CHECKING:
     from rtidp.model.policy import DiffusionPolicy
+    from rtidp.sampling.base import Sampler, WarmSampler
     from rtidp.sampling.factory import SamplerSpec
-
-
-def default_spec(method: str) -> "SamplerSpec":
-    """What a policy of `method` runs when no sampler is given (DP: RTI_DEFAULT; SDP: its buffer; CP: 1 step)."""
-    from rtidp.sampling.factory import RTI_DEFAULT, SamplerSpec
-
-    return RTI_DEFAULT if method == "dp" else SamplerSpec(method)
 
 
 def _identity(chunk: torch.Tensor) -> torch.Tensor:
     return chunk
 
 
-def _positive_int(name: str, v: Any) -> int:
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-        raise ValueError(f"{name} must be a positive integer, got {v!r}")
-    return int(v)
-
-
 class RTIController:
-    """RTI-DP (or plain DP when `steps` is None) as `reset(mask)` + `select_action(obs)`.
+    """A policy's closed loop as `reset(mask)` + `select_action(obs)`, sampling as `spec` says (rtidp.sampling.factory:
+    None is SamplerSpec.default(), rtidp's RTI; `SamplerSpec("ddpm")` is plain Diffusion Policy).
 
-    eps: the epsilon network, eps(sample (B, T, A), timestep, global_cond) -> noise (B, T, A).
-    schedule: a NoiseConfig or the policy's own diffusers scheduler (DDPM or DDIM) object.
+    eps: the network, eps(sample (B, T, A), timestep, global_cond) -> noise (B, T, A) (rtidp.sampling.base.EpsFn).
+    schedule: a NoiseConfig or the policy's own diffusers scheduler (DDPM or DDIM; with a DDIM one and a spec that
+    names no first sampler, an episode's first prediction is the scheduler's own DDIM denoise).
     action_dim: channels of the denoised sample (the action size; action + obs for inpainting policies).
-    steps: RTI's warm-start timesteps, e.g. (2, 1, 0); None: every prediction is a full denoise.
-    n_action_steps: actions handed out per prediction (RTI: 1, fully closed loop; DP: 8).
+    n_action_steps: actions handed out per prediction (None: spec.default_n_action_steps of
+    `policy_n_action_steps`, the policy's own chunk: 8 for DP's Push-T).
     obs_to_cond: observation window (B, To, O) -> global conditioning (B, C) (default: flattened).
     chunk_to_action: normalised chunk (B, T, A) -> executable actions (default: as is).
     action_start: index of the first executed action in a chunk (default To - 1, as DP and LeRobot).
-    first_kind / first_steps: the full denoise (default: DDPM over all train steps; DDIM with the
-    scheduler's own step count if `schedule` is a DDIMScheduler).
-    guess, step_kind, discrete_dims, clip_factor, tail, escalate, escalate_steps: see rtidp.sampling.rti.WarmStart.
+    discrete_dims: the action's discrete dims (RTI-clip's snap; the ensemble's majority vote): a list, taken as trained
+    on raw values (so RTI clips at the study's factor unless the spec names one), or the policy's DiscreteConfig.
     generator: the random stream of every draw (None: torch's global one).
-    ensemble: temporal ensembling (one action per prediction only): the executed action is the average of what
-    the chunks of the last predictions planned for this step, weighted exp(-ensemble * age in steps)
-    (0: plain mean; discrete dims: the weighted majority, snapped to +-1). None: the newest chunk's action.
-    refresh: every `refresh`-th prediction of an episode is a full denoise again (None: only the first).
+    samplers: (first, warm) already built for `spec` (from_policy passes compiled ones); None: built from spec.
+    The spec's `ensemble` (one action per prediction only) averages what the last chunks planned for this step,
+    weighted exp(-ensemble * age in steps); its `refresh` makes every refresh-th prediction a full denoise again.
     """
 
     def __init__(
@@ -75,65 +64,60 @@ class RTIController:
         n_obs_steps: int,
         horizon: int,
         action_dim: int,
-        steps: Sequence[int] | None = (2, 1, 0),
-        n_action_steps: int = 1,
+        spec: "SamplerSpec | None" = None,
+        n_action_steps: int | None = None,
         obs_to_cond: Callable[[torch.Tensor], torch.Tensor] | None = None,
         chunk_to_action: Callable[[torch.Tensor], torch.Tensor] | None = None,
         *,
+        policy_n_action_steps: int | None = None,
         action_start: int | None = None,
-        first_kind: str | None = None,
-        first_steps: int | None = None,
-        guess: str = "raw",
-        step_kind: str = "ddpm",
-        discrete_dims: Sequence[int] = (),
-        clip_factor: float | None = None,
+        discrete_dims: Sequence[int] | DiscreteConfig = (),
         obs_dim: int | None = None,
         generator: torch.Generator | None = None,
-        tail: str = "repeat",
-        escalate: float | None = None,
-        escalate_steps: Sequence[int] | None = None,
-        ensemble: float | None = None,
-        refresh: int | None = None,
+        samplers: "tuple[Sampler, WarmSampler | None] | None" = None,
     ) -> None:
-        if isinstance(schedule, DDIMScheduler) and first_kind is None:
-            first_kind = "ddim"
-            first_steps = schedule.num_inference_steps if first_steps is None else first_steps
-        full = FullSampler(schedule, first_kind or "ddpm", first_steps)
-        warm = None if steps is None else WarmStart(schedule, steps, guess, step_kind, discrete_dims, clip_factor,
-                                                    tail, escalate, escalate_steps)
-        self._setup(eps, full, warm, n_obs_steps, horizon, action_dim, n_action_steps, obs_to_cond,
-                    chunk_to_action, action_start, obs_dim, generator, ensemble, discrete_dims, refresh)
+        from rtidp.sampling.factory import SamplerSpec, make_first, make_warm
 
-    def _setup(self, eps: EpsFn, full: FullSampler, warm: WarmStart | None, n_obs_steps: int, horizon: int,
-               action_dim: int, n_action_steps: int, obs_to_cond: Callable | None, chunk_to_action: Callable | None,
-               action_start: int | None, obs_dim: int | None, generator: torch.Generator | None,
-               ensemble: float | None = None, discrete_dims: Sequence[int] = (), refresh: int | None = None) -> None:
+        discrete = discrete_dims if isinstance(discrete_dims, DiscreteConfig) else DiscreteConfig(tuple(map(int, discrete_dims)))
+        discrete_dims = discrete.dims
+        spec = (SamplerSpec.default() if spec is None else spec).bind(discrete)
+        if (isinstance(schedule, DDIMScheduler) and spec.kind == "rti" and spec.first_kind == "ddpm"
+                and spec.num_inference_steps is None):
+            spec = replace(spec, first_kind="ddim", num_inference_steps=schedule.num_inference_steps)
+        self.spec = spec
+        if n_action_steps is None:
+            if spec.default_n_action_steps(0) == 0 and policy_n_action_steps is None:
+                raise ValueError(f"{spec.label} executes the policy's own chunk: give n_action_steps or "
+                                 "policy_n_action_steps")
+            n_action_steps = spec.default_n_action_steps(policy_n_action_steps or 0)
+        if samplers is None:
+            samplers = make_first(spec, schedule), make_warm(spec, schedule, tuple(discrete_dims))
         self.eps = eps
-        self.full = full  # the full denoise: an episode's first prediction, or every one without warm start
-        self.warm = warm
-        self.n_obs_steps = _positive_int("n_obs_steps", n_obs_steps)
-        self.horizon = _positive_int("horizon", horizon)
-        self.action_dim = _positive_int("action_dim", action_dim)
-        self.n_action_steps = _positive_int("n_action_steps", n_action_steps)
+        self.full, self.warm = samplers  # the full denoise (an episode's first prediction, or every one); the warm step
+        self.n_obs_steps = positive_int("n_obs_steps", n_obs_steps)
+        self.horizon = positive_int("horizon", horizon)
+        self.action_dim = positive_int("action_dim", action_dim)
+        self.n_action_steps = positive_int("n_action_steps", n_action_steps)
         self.action_start = self.n_obs_steps - 1 if action_start is None else int(action_start)
         if not 0 <= self.action_start or self.action_start + self.n_action_steps > self.horizon:
             raise ValueError(
                 f"n_action_steps {self.n_action_steps} from action_start {self.action_start} does not fit in the "
                 f"horizon {self.horizon} (at most {self.horizon - self.action_start})"
             )
-        if ensemble is not None:
-            if isinstance(ensemble, bool) or not isinstance(ensemble, (int, float)) or not np.isfinite(ensemble):
-                raise ValueError(f"ensemble must be a finite number (the decay per step of age), got {ensemble!r}")
-            if self.n_action_steps != 1:
-                raise ValueError(f"temporal ensembling executes one action per prediction, got n_action_steps {self.n_action_steps}")
+        ensemble = spec.ensemble
+        if ensemble is not None and self.n_action_steps != 1:
+            raise ValueError(f"temporal ensembling executes one action per prediction, got n_action_steps {self.n_action_steps}")
         self.ensemble = None if ensemble is None else float(ensemble)
-        self.refresh = None if refresh is None else _positive_int("refresh", refresh)
+        self.refresh = spec.refresh
         self.discrete_dims = tuple(int(d) for d in discrete_dims)
         self.obs_dim = obs_dim
         self.device: torch.device | None = None  # the network's device when known (from_policy): obs must be there
         self.obs_to_cond = obs_to_cond or self._flatten_newest
         self.chunk_to_action = chunk_to_action or _identity
         self.generator = generator
+        self.backend_used, self.backend_note = "eager", None  # what runs the network (from_policy: the backend's word)
+        self.obs_features: tuple[tuple[str, int], ...] = ()  # the names a dict observation is keyed by (from_policy)
+        self.obs_to_env: list[int] | None = None  # columns of the network's order that give the flat (env) order
         self.window = ObsWindow(self.n_obs_steps)
         self.reset()
 
@@ -150,40 +134,52 @@ class RTIController:
         eps: EpsFn | None = None,
         generator: torch.Generator | None = None,
         backend: str | None = None,
+        *,
+        seed: int | None = None,
+        threads: int | None = None,
     ) -> "RTIController":
-        """A controller for an rtidp policy (however it was loaded). spec None: rtidp.sampling.factory.RTI_DEFAULT
-        (an SDP or CP policy: its own sampler, see default_spec).
+        """A controller for an rtidp policy (however it was loaded).
 
-        n_action_steps None: 1 for RTI, the policy's own (e.g. 8) for ddpm/ddim. backend: how the network and the
-        warm step run (rtidp.deploy.CONTROLLER_BACKENDS; None: DEFAULT_BACKEND, the compiled graph,
-        checked against eager when built; "eager" for plain PyTorch). eps: a stand-in for the policy's network
-        (then the sampling loop runs in Python; backend must be None or "eager").
+        spec None: the policy kind's default (DP: SamplerSpec.default(), RTI-clip for raw discrete dims; SDP: its
+        buffer; CP: 1 step); a given spec is bound to the policy (SamplerSpec.for_policy). n_action_steps None:
+        spec.default_n_action_steps of the policy's own. backend: how the network and the warm step run
+        (rtidp.deploy.CONTROLLER_BACKENDS; None: DEFAULT_BACKEND, the compiled graph, checked against eager when
+        built; "eager" for plain PyTorch). eps: a stand-in for the policy's network (then the sampling loop runs in
+        Python; backend must be None or "eager"). seed: a generator seeded with it (instead of `generator`), so a
+        run repeats; threads: torch's intra-op threads (torch.set_num_threads, process-wide).
         """
         from rtidp.deploy import DEFAULT_BACKEND
         from rtidp.deploy.compiled import fast_samplers
-        from rtidp.sampling.factory import make_samplers
+        from rtidp.kinds import kind_of
 
-        spec = spec or default_spec(policy.method)
-        if n_action_steps is None:
-            n_action_steps = spec.default_n_action_steps(policy.cfg.data.n_action_steps)
-        if spec.kind == "sdp" and n_action_steps != policy.cfg.data.n_action_steps:
-            raise ValueError(f"an SDP buffer executes its whole first chunk: n_action_steps must be "
-                             f"{policy.cfg.data.n_action_steps}, got {n_action_steps}")
-        spec.check_method(policy.method)
+        kind = kind_of(policy.cfg)
+        spec = kind.default_spec(policy.cfg) if spec is None else spec.for_policy(policy.cfg)
+        kind.check_spec(spec)
+        if seed is not None:
+            if generator is not None:
+                raise ValueError("give seed or generator, not both")
+            generator = torch.Generator(device=next(policy.model.parameters()).device).manual_seed(int(seed))
+        if threads is not None:
+            torch.set_num_threads(positive_int("threads", threads))
         if eps is not None:
             if backend not in (None, "eager"):
                 raise ValueError(f"give eps or backend {backend!r}, not both")
-            first, warm = make_samplers(spec, policy.cfg)
+            samplers, used, note = kind.make_samplers(spec, policy.cfg), "eager", None
         else:
-            eps, first, warm = fast_samplers(policy, spec, backend or DEFAULT_BACKEND)
-        ctl = cls.__new__(cls)
-        ctl._setup(
-            eps, first, warm,
-            policy.n_obs_steps, policy.horizon, policy.sample_dim, n_action_steps, policy.global_cond,
-            policy.from_model_space, policy.action_start, policy.cfg.model.obs_dim, generator,
-            spec.ensemble, policy.cfg.discrete.dims, spec.refresh,
-        )
+            fast = fast_samplers(policy, spec, backend or DEFAULT_BACKEND)
+            eps, samplers, used, note = fast.eps, (fast.first, fast.warm), fast.backend_used, fast.note
+        n = policy.cfg.data.n_action_steps
+        if n_action_steps is not None:
+            kind.check_n_action_steps(n_action_steps, policy.cfg)
+        ctl = cls(eps, policy.cfg.noise, policy.n_obs_steps, policy.horizon, policy.sample_dim, spec, n_action_steps,
+                  policy.global_cond, policy.from_model_space, policy_n_action_steps=n, action_start=policy.action_start,
+                  discrete_dims=policy.cfg.discrete, obs_dim=policy.cfg.model.obs_dim, generator=generator,
+                  samplers=samplers)
         ctl.device = next(policy.model.parameters()).device
+        ctl.backend_used, ctl.backend_note = used, note
+        d = policy.cfg.data
+        ctl.obs_features = d.obs_features
+        ctl.obs_to_env = [d.obs_index.index(i) for i in range(len(d.obs_index))] if d.obs_index else None
         return ctl
 
     # ----- state -----
@@ -225,6 +221,8 @@ class RTIController:
 
     # ----- acting -----
     def _obs(self, obs: Any) -> tuple[torch.Tensor, bool]:
+        if isinstance(obs, Mapping):
+            obs = flat_observation(obs, self.obs_features, self.obs_to_env)
         o = obs if isinstance(obs, torch.Tensor) else torch.as_tensor(np.asarray(obs))
         single = o.ndim == 1
         if single:
@@ -242,7 +240,9 @@ class RTIController:
         return o, single
 
     def select_action(self, obs: Any) -> torch.Tensor:
-        """The next action (B, A) for the newest observation (B, O); predicts where an env's queue is empty."""
+        """The next action (B, A) for the newest observation: a flat (B, O) array in the policy's environment order,
+        or a dict keyed by the policy's own feature names (`obs_features`, e.g. a LeRobot folder's
+        "observation.state", ...) of (B, width) arrays; predicts where an env's queue is empty."""
         o, single = self._obs(obs)
         window = self.window.push(o)
         self._ensure_state(o)

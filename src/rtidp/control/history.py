@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+from typing import Any, Mapping, Sequence
+
+import numpy as np
 import torch
+
+from rtidp.validate import positive_int
 
 
 class ObsWindow:
     """A (B, To, O) window of recent observations; a reset environment's next observation fills its window."""
 
     def __init__(self, n_obs_steps: int) -> None:
-        if isinstance(n_obs_steps, bool) or not isinstance(n_obs_steps, int) or n_obs_steps < 1:
-            raise ValueError(f"n_obs_steps must be a positive integer, got {n_obs_steps!r}")
-        self.n_obs_steps = n_obs_steps
+        self.n_obs_steps = positive_int("n_obs_steps", n_obs_steps)
         self.buf: torch.Tensor | None = None
         self.fill: torch.Tensor | None = None  # (B,) bool: the next observation fills the whole window
 
@@ -43,3 +46,25 @@ class ObsWindow:
             self.fill = torch.zeros_like(self.fill)
         self.buf = buf
         return buf
+
+
+def flat_observation(obs: Mapping[str, Any], features: Sequence[tuple[str, int]],
+                     to_env: Sequence[int] | None = None) -> torch.Tensor:
+    """A dict observation keyed by a policy's feature names (its data.obs_features, in the network's order) as the
+    flat array the policy takes: its features concatenated, then reordered by `to_env` into the environment order
+    the policy's data.obs_index expects (None: the same order)."""
+    names = [n for n, _ in features]
+    if not names:
+        raise ValueError("this policy declares no observation names (data.obs_features): pass a flat array")
+    if sorted(obs) != sorted(names):
+        raise ValueError(f"observation keys {sorted(obs)} differ from the policy's {names}")
+    parts = []
+    for name, width in features:
+        v = obs[name] if isinstance(obs[name], torch.Tensor) else torch.as_tensor(np.asarray(obs[name]))
+        if v.shape[-1:] != (width,) or v.ndim not in (1, 2):
+            raise ValueError(f"observation {name!r} must have shape ({width},) or (B, {width}), got {tuple(v.shape)}")
+        parts.append(v if v.is_floating_point() else v.to(torch.float32))
+    if len({p.shape[:-1] for p in parts}) > 1:
+        raise ValueError(f"observations {names} must share one batch shape, got {[tuple(p.shape) for p in parts]}")
+    net = torch.cat(parts, dim=-1)
+    return net if to_env is None else net[..., list(to_env)]

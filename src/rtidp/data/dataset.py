@@ -41,12 +41,26 @@ def check_array(cfg: PolicyConfig, path: str | Path, name: str, arr: np.ndarray)
         raise DatasetError(f"{path}: {name} contains NaN or inf")
 
 
+def check_dataset(cfg: PolicyConfig) -> Path:
+    """The configured dataset's path, if it is there; else a DatasetError that says how to get it (before any work)."""
+    from rtidp.data.pusht_download import HOW
+
+    if cfg.task in ROBOMIMIC_TASKS and not cfg.data.path:
+        raise DatasetError(f"task {cfg.task!r} needs data.path: a robomimic hdf5 file (make one with `rtidp demos`)")
+    path = cfg.data.resolved_path()
+    if not path.exists():
+        hint = HOW if cfg.task in PUSHT_TASKS else f"make it with `rtidp demos {cfg.task}` or give --dataset"
+        raise DatasetError(f"dataset not found: {path}; {hint}")
+    return path
+
+
 def load_task_arrays(cfg: PolicyConfig) -> tuple[ReplayBuffer | LowdimDemos, np.ndarray, np.ndarray]:
     """Observation and action arrays of the configured task, checked against the model's dimensions.
 
     pusht_state reads Diffusion Policy's zarr replay buffer; the robosuite tasks read a robomimic hdf5 file
     (ours from `rtidp demos`, or a real robomimic low_dim.hdf5) with DP's low-dim observation keys.
     """
+    check_dataset(cfg)
     if cfg.task in PUSHT_TASKS:
         buffer: ReplayBuffer | LowdimDemos = ReplayBuffer(cfg.data.resolved_path())
         obs = (pusht_lowdim_obs if cfg.task == "pusht_state" else pusht_image_obs)(buffer)  # type: ignore[arg-type]

@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import time
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING, NamedTuple
 
 import torch
 
@@ -21,8 +23,13 @@ from rtidp.deploy import CONTROLLER_BACKENDS, DEFAULT_BACKEND
 from rtidp.deploy.graph import WarmGraph, draw_noise
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.model.runtime import BackendMismatch, frozen_trace
-from rtidp.sampling.base import EpsFn
+from rtidp.sampling.base import EpsFn, Sampler, WarmSampler
 from rtidp.sampling.rti import WarmStart
+
+if TYPE_CHECKING:
+    from rtidp.sampling.factory import SamplerSpec
+
+log = logging.getLogger(__name__)
 
 
 CACHE_ENV = "RTIDP_CACHE"
@@ -141,28 +148,62 @@ class CompiledWarm:
         return self.run(eps, prev, n_executed, cond, generator)[0]
 
 
-def fast_samplers(policy: DiffusionPolicy, spec, backend: str = DEFAULT_BACKEND):  # type: ignore[no-untyped-def]
-    """(eps, first sampler, warm start or None) for `spec` on `backend` (see CONTROLLER_BACKENDS)."""
+class FastSamplers(NamedTuple):
+    """What a backend runs: the network, the (first, warm) samplers, the backend actually used and, when that is not
+    the one asked for, why."""
+
+    eps: EpsFn
+    first: Sampler
+    warm: WarmSampler | None
+    backend_used: str
+    note: str | None = None
+
+
+_NOTED: set[str] = set()
+
+
+def _fell_back(asked: str, used: str, why: str) -> str:
+    note = f"backend {asked!r} runs as {used!r}: {why}"
+    if note not in _NOTED:  # once per process and reason
+        _NOTED.add(note)
+        log.info(note)
+    return note
+
+
+def fast_samplers(policy: DiffusionPolicy, spec: "SamplerSpec", backend: str = DEFAULT_BACKEND) -> FastSamplers:
+    """The network and samplers of `spec` on `backend` (see CONTROLLER_BACKENDS), saying what actually runs: a
+    backend that cannot serve this policy or sampler falls back (logged once, with the reason)."""
+    from rtidp.kinds import kind_of
     from rtidp.model.runtime import make_eps, traced_times_eps
-    from rtidp.sampling.factory import BASELINE_KINDS, make_samplers
 
     if backend not in CONTROLLER_BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; expected one of: {', '.join(CONTROLLER_BACKENDS)}")
-    first, warm = make_samplers(spec, policy.cfg)
+    kind = kind_of(policy.cfg)
+    first, warm = kind.make_samplers(spec, policy.cfg)
     w = next(policy.model.parameters())
-    if spec.kind in BASELINE_KINDS:
+    if backend == "eager":
+        return FastSamplers(policy.eps, first, warm, "eager")
+    if w.device.type != "cpu" or w.dtype != torch.float32:
+        why = f"the traces are made and checked on CPU in float32; the weights are {w.dtype} on {w.device}"
+        return FastSamplers(policy.eps, first, warm, "eager", _fell_back(backend, "eager", why))
+    if kind.time_cond != "step":  # SDP's and CP's networks take other time inputs: their own trace
         if backend == "onnx":
             raise ValueError("the onnx backend exports DP networks only; run SDP and CP policies on graph, jit or eager")
-        if backend == "eager" or w.device.type != "cpu" or w.dtype != torch.float32:
-            return policy.eps, first, warm
-        return traced_times_eps(policy, optimize=backend == "jit-opt"), first, warm
-    if backend == "eager" or policy.inpaint or w.device.type != "cpu" or w.dtype != torch.float32:
-        # inpainting: the network alone is not the whole eps; the traces are made and checked on CPU in float32
-        return policy.eps, first, warm
+        used = "jit" if backend == "graph" else backend
+        note = None if backend != "graph" else _fell_back(backend, used, f"{kind.name} warm steps are not compiled")
+        return FastSamplers(traced_times_eps(policy, optimize=backend == "jit-opt"), first, warm, used, note)
+    if policy.inpaint:  # the network alone is not the whole eps
+        why = "an obs-inpainting policy's eps is more than its network"
+        return FastSamplers(policy.eps, first, warm, "eager", _fell_back(backend, "eager", why))
     eps = make_eps(policy, "jit" if backend == "graph" else backend)
-    if backend == "graph" and warm is not None and warm.fallback is None and warm.step_kind == "ddpm":
+    if backend != "graph" or not isinstance(warm, WarmStart):
+        return FastSamplers(eps, first, warm, backend)
+    why = None
+    if warm.fallback is not None or warm.step_kind != "ddpm":
+        why = "adaptive or DDIM warm steps run in a Python loop over the traced network"
+    else:
         try:
-            return eps, first, CompiledWarm(policy, warm)
-        except ValueError:  # a scheduler configuration the graph does not cover
-            pass
-    return eps, first, warm
+            return FastSamplers(eps, first, CompiledWarm(policy, warm), "graph")
+        except ValueError as e:  # a scheduler configuration the graph does not cover
+            why = f"the warm step could not be compiled ({e})"
+    return FastSamplers(eps, first, warm, "jit", _fell_back(backend, "jit", why))

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import shutil
 import time
 import warnings
@@ -24,6 +25,7 @@ from rtidp.deploy.graph import FullGraph, WarmGraph
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.sampling.factory import SamplerSpec, make_first, make_warm
 
+log = logging.getLogger(__name__)
 FORMAT = "rtidp-onnx/1"
 RUNNER = Path(__file__).with_name("onnx_runner.py")
 
@@ -55,35 +57,44 @@ def _onnx(module: nn.Module, example: tuple[torch.Tensor, ...], names: list[str]
                           output_names=["chunk", "actions"], dynamic_axes=batch_axes)
 
 
-def export_policy(policy: DiffusionPolicy, out: str | Path, spec: SamplerSpec | None = None,
-                  source: str | Path | None = None) -> dict[str, Any]:
-    """Write the export folder for `policy` with warm start `spec` (None: RTI_DEFAULT); returns policy.json's dict."""
-    from rtidp.sampling.factory import RTI_DEFAULT
-
-    spec = spec or RTI_DEFAULT
-    spec.check_method(policy.method)
+def exportable_spec(policy: DiffusionPolicy, spec: SamplerSpec | None = None) -> SamplerSpec:
+    """`spec` (None: SamplerSpec.default()) bound to the policy, if export can write it; else a ValueError saying why
+    (checked before any work, so a command can refuse before it starts)."""
+    spec = (SamplerSpec.default() if spec is None else spec).for_policy(policy.cfg)
+    policy.kind.check_spec(spec)
     if spec.kind != "rti":
-        raise ValueError("export writes an RTI policy: give an rti sampler spec")
+        raise ValueError(f"export writes an RTI policy: give an rti sampler (got {spec.kind!r})")
     if spec.ensemble is not None or spec.refresh is not None or spec.escalate is not None:
         raise ValueError("export covers the warm start itself; ensemble, refresh and escalate are not exported")
+    if spec.first_kind != "ddpm" or spec.step_kind != "ddpm":
+        raise ValueError("export's first prediction and warm steps are DDPM ones (first_kind and step_kind ddpm)")
     if policy.inpaint:
         raise ValueError("export needs a global-cond policy (obs-inpainting policies are not exported)")
+    return spec
+
+
+def export_policy(policy: DiffusionPolicy, out: str | Path, spec: SamplerSpec | None = None,
+                  source: str | Path | None = None) -> dict[str, Any]:
+    """Write the export folder for `policy` with warm start `spec` (see exportable_spec: bound to the policy, so the
+    runner runs what every entry point resolves); returns policy.json's dict."""
+    spec = exportable_spec(policy, spec)
     policy = policy.eval()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     warm = make_warm(spec, policy.cfg.noise, policy.cfg.discrete.dims)
     first = make_first(spec, policy.cfg.noise)
-    if first.kind != "ddpm":
-        raise ValueError("export's first prediction is a DDPM denoise (first_kind ddpm)")
     wg = WarmGraph(policy, warm)  # type: ignore[arg-type]
     fg = FullGraph(policy, first.step, [int(t) for t in first.scheduler.timesteps])  # type: ignore[arg-type]
     To, O, T, A = policy.n_obs_steps, policy.cfg.model.obs_dim, policy.horizon, policy.sample_dim
     obs = torch.zeros(1, To, O)
     t0 = time.perf_counter()
+    log.info("export 1/2: warm.onnx (%s, %d network calls) ...", spec.label, warm.nfe)  # type: ignore[union-attr]
     _onnx(_WarmExport(policy, wg), (obs, torch.zeros(1, T, A), torch.ones(1, dtype=torch.long), torch.zeros(wg.n_noise, 1, T, A)),
           ["obs", "prev", "n_executed", "noise"], out / "warm.onnx",
           {"obs": {0: "batch"}, "prev": {0: "batch"}, "n_executed": {0: "batch"}, "noise": {1: "batch"},
            "chunk": {0: "batch"}, "actions": {0: "batch"}})
+    log.info("export 2/2: first.onnx (every one of the %d DDPM steps unrolled; a few minutes for a full-size network; "
+             "warm.onnx took %.0f s) ...", len(first.scheduler.timesteps), time.perf_counter() - t0)
     _onnx(_FirstExport(policy, fg), (obs, torch.zeros(fg.n_noise, 1, T, A)), ["obs", "noise"], out / "first.onnx",
           {"obs": {0: "batch"}, "noise": {1: "batch"}, "chunk": {0: "batch"}, "actions": {0: "batch"}})
     shutil.copyfile(RUNNER, out / "runner.py")
@@ -91,6 +102,7 @@ def export_policy(policy: DiffusionPolicy, out: str | Path, spec: SamplerSpec | 
         "format": FORMAT, "task": policy.cfg.task, "n_obs_steps": To, "obs_dim": O, "horizon": T, "sample_dim": A,
         "action_dim": policy.cfg.model.action_dim, "action_start": policy.action_start,
         "n_action_steps": spec.default_n_action_steps(policy.cfg.data.n_action_steps),
+        "spec": {k: list(v) if isinstance(v, tuple) else v for k, v in spec.to_dict().items()},  # what was exported
         "warm": {"steps": warm.steps, "guess": spec.guess, "tail": spec.tail, "clip_factor": spec.clip_factor,  # type: ignore[union-attr]
                  "n_noise": wg.n_noise},
         "first": {"sampler": first.name, "n_noise": fg.n_noise},

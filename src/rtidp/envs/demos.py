@@ -10,9 +10,12 @@ import multiprocessing as mp
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from rtidp.envs.experts import ScriptedExpert
 from tqdm import tqdm
 
 from rtidp.data.robomimic_hdf5 import Demo, write_demos
@@ -41,7 +44,6 @@ class CollectStats:
 
 def run_expert_episode(env: Any, task: str, seed: int) -> tuple[Demo, bool]:
     """One expert episode from reset seed `seed`: the recorded demo and whether it succeeded."""
-    from rtidp.envs.experts import make_expert
 
     env.reset(seed=seed)
     expert = make_expert(task, env, np.random.default_rng(seed + STYLE_SEED_OFFSET))
@@ -146,3 +148,14 @@ def collect_to_file(task: str, n_episodes: int, out: str | Path, seed_start: int
     demos, stats, env_args = collect(task, n_episodes, seed_start, workers, progress=progress)
     write_demos(out, demos, env_args)
     return stats
+
+
+def make_expert(task: str, env: Any, rng: np.random.Generator) -> "ScriptedExpert":
+    """The scripted expert of a robosuite task, its style drawn from `rng`."""
+    from rtidp.envs.expert_square import SquareExpert
+    from rtidp.envs.experts import CanExpert, LiftExpert
+
+    experts = {"lift_lowdim": LiftExpert, "can_lowdim": CanExpert, "square_lowdim": SquareExpert}
+    if task not in experts:
+        raise ValueError(f"no scripted expert for task {task!r}; available: {sorted(experts)}")
+    return experts[task](env, rng)

@@ -15,6 +15,7 @@ import numpy as np
 from gym_pusht.envs.pusht import PushTEnv
 from gymnasium import spaces
 
+from rtidp.tasks import DP_STARTS, START_STATES
 from rtidp.envs.pusht_keypoints import block_center_of_gravity, body_keypoints, world_keypoints
 
 WORKSPACE = 512.0
@@ -75,7 +76,7 @@ class PushTKeypointsEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, start: StartMode = "dp", max_episode_steps: int = 300, render_size: int = 256) -> None:
-        if start not in ("dp", "gym"):
+        if start not in START_STATES:
             raise ValueError(f"start must be 'dp' or 'gym', got {start!r}")
         if render_size < MIN_RENDER_SIZE:
             raise ValueError(f"render_size must be >= {MIN_RENDER_SIZE} (gym-pusht's marker), got {render_size}")
@@ -99,7 +100,7 @@ class PushTKeypointsEnv(gym.Env):
         options = options or {}
         if options.get("state") is not None:
             sim_options = {"reset_to_state": legacy_preimage(options["state"])}
-        elif self.start == "dp":
+        elif self.start == DP_STARTS:
             dp_seed = seed if seed is not None else int(self.np_random.integers(0, 2**31 - 1))
             sim_options = {"reset_to_state": dp_start_state(dp_seed)}
         else:

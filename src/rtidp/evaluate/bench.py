@@ -20,8 +20,7 @@ from rtidp.deploy.compiled import fast_samplers
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.model.runtime import make_eps, sample_shape
 from rtidp.sampling.base import EpsFn
-from rtidp.sampling.consistency import CLEAN
-from rtidp.sampling.factory import BASELINE_KINDS, SamplerSpec
+from rtidp.sampling.factory import SamplerSpec
 
 COLUMNS = ("sampler", "batch", "backend", "nfe", "pred_ms_median", "pred_ms_p90", "forward_ms_median",
            "forward_ms_p90", "encode_ms_median", "encoder_share", "overhead", "speedup_vs_first_spec")
@@ -67,12 +66,8 @@ def _forward_ms(policy: DiffusionPolicy, eps: EpsFn, obs: torch.Tensor, n_calls:
     x = torch.randn((obs.shape[0], *sample_shape(policy)), generator=g)
     cond = policy.global_cond(obs)
     t = torch.tensor(policy.cfg.noise.num_train_timesteps // 2)
-    if policy.method == "sdp":  # a level per position
-        t = t.expand(x.shape[0], x.shape[1])
-    elif policy.method == "cp":  # the student's time and stop time
-        t, stop = t.expand(x.shape[0]), torch.full((x.shape[0],), CLEAN)
-        return _timed(lambda: eps(x, t, cond, stop), n_calls, warmup)  # type: ignore[call-arg]
-    return _timed(lambda: eps(x, t, cond), n_calls, warmup)
+    times = policy.kind.time_inputs(t, x.shape[0], x.shape[1])
+    return _timed(lambda: eps(x, times[0], cond, *times[1:]), n_calls, warmup)
 
 
 PAPER_LOOP = "paper-loop"
@@ -92,7 +87,7 @@ def _steady_runner(policy: DiffusionPolicy, spec: SamplerSpec, backend: str, obs
         g = torch.Generator().manual_seed(seed)
         loop.predict(obs, g)  # the full denoise, untimed
         return (lambda: loop.predict(obs, g)), (lambda: float(len(spec.rti_steps)))
-    if spec.kind in BASELINE_KINDS:  # a chunk per prediction, all of it executed (SDP's buffer shifts by a chunk)
+    if "rti" not in policy.kind.samplers:  # a baseline: a chunk per prediction, all of it executed (SDP's buffer shifts by a chunk)
         ctl = RTIController.from_policy(policy, spec, backend=backend, generator=torch.Generator().manual_seed(seed))
         ctl.predict(obs)
         return (lambda: ctl.predict(obs)), (lambda: ctl.last_nfe)
@@ -142,10 +137,10 @@ def bench(
     if backend == PAPER_LOOP:  # the paper's loop runs its own method only: raw-guess RTI
         specs = [s for s in specs if s.kind == "rti" and s.guess == "raw"]
     net = {"graph": "jit", PAPER_LOOP: "eager"}.get(backend, backend)
-    if policy.method == "dp":
+    if policy.kind.time_cond == "step":
         eps = make_eps(policy, net, batch_sizes=tuple(batches))
     else:  # the network the baseline's controller runs
-        eps = fast_samplers(policy, specs[0], backend)[0]
+        eps = fast_samplers(policy, specs[0], backend).eps
     rows: list[dict[str, Any]] = []
     with torch.inference_mode():
         for b in batches:

@@ -19,63 +19,55 @@ from rtidp.evaluate.metrics import nfe_histogram_text
 from rtidp.evaluate.rollout import EvalConfig, evaluate, group_per_worker
 from rtidp.sampling.factory import SamplerSpec
 from rtidp.sampling.rti import parse_steps
+from rtidp.evaluate.observations import observation_sample
 from rtidp.tasks import PUSHT
+from rtidp.validate import is_int
 
 if TYPE_CHECKING:
     from rtidp.config import PolicyConfig
 
-RTI_CLIP_FACTOR = 10.0  # RTI-clip's default: the guess's discrete dims snapped to +-1/10
-
-
 @dataclass(frozen=True)
 class Row:
-    """One compared configuration: a sampler, how many actions run per prediction, and (optionally) its own policy."""
+    """One compared configuration: a sampler, how many actions run per prediction, (optionally) its own policy, and
+    whether it is the reference the speed-up column divides (the policy's own full denoise)."""
 
     name: str
     spec: SamplerSpec
     n_action_steps: int
     checkpoint: str | None = None  # None: the comparison's checkpoint
+    reference: bool = False
 
 
-def default_clip_factor(cfg: "PolicyConfig") -> float | None:
-    """RTI_CLIP_FACTOR for a policy trained on raw discrete dims (RTI-clip), None otherwise (none, or 'scale')."""
-    return RTI_CLIP_FACTOR if cfg.discrete.dims and not cfg.discrete.scale_factor else None
-
-
-def default_rows(auto: SamplerSpec | list[int] | None, cfg: "PolicyConfig | None" = None) -> list[Row]:
-    """The rows `rtidp compare` runs without --rows: Push-T's sampler sweep, or DP and RTI on another task.
-
-    cfg: the compared policy's config (None: Push-T). On another task the RTI rows clip the guess's discrete
-    dims (RTI-clip, factor 10) when the policy has discrete dims and no scale_factor.
-    auto: `rtidp tune-k`'s warm start (a spec, or its step list with the paper's raw guess), one more RTI row.
-    """
-    from rtidp.sampling.factory import RTI_CHUNKED, RTI_CLOSED
-
-    dp = Row("DP (DDPM-100, 8 actions)", SamplerSpec("ddpm"), 8)
-    clip = None
-    if cfg is not None and cfg.task != PUSHT:
-        clip = default_clip_factor(cfg)
-        rti = "RTI-clip" if clip else "RTI"
-        rows = [dp, Row(f"{rti} [2,1,0]", SamplerSpec("rti", rti_steps=(2, 1, 0), clip_factor=clip), 1),
-                Row(f"{rti} [30,15,7,3,0] renoise, 8 actions (default)", replace(RTI_CHUNKED, clip_factor=clip), 8)]
+def default_rows(auto: SamplerSpec | list[int] | None, cfg: "PolicyConfig") -> list[Row]:
+    """The rows `rtidp compare` runs without --rows, with the policy's own numbers (its chunk and train steps): on
+    Push-T the sampler sweep, on another task DP and RTI. RTI rows are bound to the policy (SamplerSpec.for_policy:
+    RTI-clip for raw discrete dims). auto: `rtidp tune-k`'s warm start (a spec, or its step list: the paper's raw
+    guess), one more row."""
+    n, k = cfg.data.n_action_steps, cfg.noise.num_inference_steps or cfg.noise.num_train_timesteps
+    dp = Row(f"DP (DDPM-{k}, {n} actions)", SamplerSpec("ddpm"), n, reference=True)
+    default = SamplerSpec.default().for_policy(cfg)
+    rti = "RTI-clip" if default.clip_factor else "RTI"
+    chunked = Row(f"{rti} [30,15,7,3,0] renoise, {n} actions (default)", default, n)
+    if cfg.task != PUSHT:
+        rows = [dp, Row(f"{rti} [2,1,0]", SamplerSpec.paper().for_policy(cfg), 1), chunked]
     else:
-        rti = "RTI"
+        renoise = replace(SamplerSpec.paper(), guess="renoise")
         rows = [
             dp,
-            Row("DDPM-100, 1 action", SamplerSpec("ddpm"), 1),
+            Row(f"DDPM-{k}, 1 action", SamplerSpec("ddpm"), 1),
             Row("DDIM-3 cold, 1 action", SamplerSpec("ddim", 3), 1),
             Row("DDIM-10 cold, 1 action", SamplerSpec("ddim", 10), 1),
-            Row("RTI [2,1,0] (the paper's: raw guess)", SamplerSpec("rti", rti_steps=(2, 1, 0)), 1),
-            Row("RTI [2,1,0] renoise", SamplerSpec("rti", rti_steps=(2, 1, 0), guess="renoise"), 1),
+            Row("RTI [2,1,0] (the paper's: raw guess)", SamplerSpec.paper(), 1),
+            Row("RTI [2,1,0] renoise", renoise, 1),
             Row("RTI [2,1,0] renoise, adaptive (> 0.0285: [10,5,0])",
-                SamplerSpec("rti", rti_steps=(2, 1, 0), guess="renoise", escalate=0.0285, escalate_steps=(10, 5, 0)), 1),
-            Row("RTI [2,1,0] renoise, refresh 16 (closed loop)", RTI_CLOSED, 1),
-            Row("RTI [30,15,7,3,0] renoise, 8 actions (default)", RTI_CHUNKED, 8),
+                replace(renoise, escalate=0.0285, escalate_steps=(10, 5, 0)), 1),
+            Row("RTI [2,1,0] renoise, refresh 16 (closed loop)", SamplerSpec.closed_loop(), 1),
+            chunked,
         ]
     if auto is not None:
-        spec = auto if isinstance(auto, SamplerSpec) else SamplerSpec("rti", rti_steps=tuple(auto))
-        spec = replace(spec, clip_factor=clip) if clip else spec
-        rows.append(Row(f"{rti} auto K'={spec.rti_steps[0]} ({spec.guess})", spec, 1))
+        spec = auto if isinstance(auto, SamplerSpec) else replace(SamplerSpec.paper(), rti_steps=tuple(auto))
+        spec = spec.for_policy(cfg)
+        rows.append(Row(f"{rti} auto K'={spec.rti_steps[0]} ({spec.guess})", spec, 1))  # type: ignore[index]
     return rows
 
 
@@ -84,15 +76,15 @@ class RowsFileError(ValueError):
     """A rows file is missing, not JSON, or holds a row with a bad field."""
 
 
-ROW_KEYS = {"name", "sampler", "n_action_steps", "checkpoint"}
+ROW_KEYS = {"name", "sampler", "n_action_steps", "checkpoint", "reference"}
 SAMPLER_KEYS = {f.name for f in fields(SamplerSpec)}
 
 
 def row_to_json(row: Row) -> dict[str, Any]:
     """A row as a rows-file object: {"name", "sampler": {SamplerSpec fields}, "n_action_steps"[, "checkpoint"]}.
 
-    The sampler keeps "kind", RTI's "rti_steps" and the fields that differ from SamplerSpec's defaults (the
-    loader fills those in)."""
+    The sampler keeps "kind", RTI's "rti_steps" and the fields that differ from SamplerSpec's (an "rti" one's: the
+    default preset's; the loader fills those in)."""
     default = SamplerSpec(row.spec.kind).to_dict()
     keep = {"kind", "rti_steps"} if row.spec.kind == "rti" else {"kind"}
     spec = {k: v for k, v in row.spec.to_dict().items() if k in keep or v != default[k]}
@@ -102,6 +94,8 @@ def row_to_json(row: Row) -> dict[str, Any]:
     d: dict[str, Any] = {"name": row.name, "sampler": spec, "n_action_steps": row.n_action_steps}
     if row.checkpoint is not None:
         d["checkpoint"] = row.checkpoint
+    if row.reference:
+        d["reference"] = True
     return d
 
 
@@ -134,7 +128,7 @@ def row_from_json(obj: Any, where: str) -> Row:
                             f"expected {sorted(SAMPLER_KEYS)}")
     if "kind" not in sampler:
         raise bad("sampler.kind", "is missing (ddpm, ddim or rti)")
-    spec_kw = dict(sampler)
+    spec_kw = {k: v for k, v in sampler.items() if v is not None}  # null: not given
     for key in ("rti_steps", "escalate_steps"):
         if spec_kw.get(key) is None:
             continue
@@ -153,12 +147,15 @@ def row_from_json(obj: Any, where: str) -> Row:
     except ValueError as e:
         raise RowsFileError(f"{where}: field 'sampler': {e}") from None
     n = obj.get("n_action_steps")
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+    if not is_int(n) or n < 1:
         raise bad("n_action_steps", f"must be an integer >= 1, got {n!r}")
     ckpt = obj.get("checkpoint")
     if ckpt is not None and (not isinstance(ckpt, str) or not ckpt.strip()):
         raise bad("checkpoint", f"must be a non-empty path string or absent, got {ckpt!r}")
-    return Row(name, spec, n, ckpt)
+    ref = obj.get("reference", False)
+    if not isinstance(ref, bool):
+        raise bad("reference", f"must be true or false, got {ref!r}")
+    return Row(name, spec, n, ckpt, ref)
 
 
 def rows_from_json(data: Any, source: str = "rows") -> list[Row]:
@@ -201,13 +198,6 @@ def load_rows(path: str | Path) -> list[Row]:
     return rows_from_json(read_json(path, RowsFileError, "rows file"), str(path))
 
 
-def observation_sample(policy: Any, n: int = 256, seed: int = 0) -> torch.Tensor:
-    """Real (n, To, obs_dim) observation histories from the policy's dataset, for latency timing."""
-    from rtidp.data.dataset import sample_observations
-
-    return sample_observations(policy.cfg, n, seed)  # (n, To, obs_dim): To is the policy's n_obs_steps
-
-
 def compare(
     checkpoint: str,
     rows: list[Row],
@@ -220,8 +210,10 @@ def compare(
     progress: bool = True,
     backend: str = DEFAULT_BACKEND,
     trust_pickle: bool = False,
+    dataset: str | None = None,
 ) -> list[dict[str, Any]]:
-    """Evaluate every row on the same seeds, then time each at batch 1; returns one result dict per row."""
+    """Evaluate every row on the same seeds, then time each at batch 1 on observations from `dataset` (None: the
+    policy's own demonstrations, else its simulator: rtidp.evaluate.observations); one result dict per row."""
     from rtidp.evaluate.bench import bench
     from rtidp.interop import load_policy_any
 
@@ -233,8 +225,7 @@ def compare(
         cfg = EvalConfig(checkpoint=row.checkpoint or checkpoint, sampler=row.spec, n_episodes=n_episodes,
                          seed_start=seed_start, n_action_steps=row.n_action_steps, workers=workers, batch=batch,
                          max_steps=max_steps, trust_pickle=trust_pickle, backend=backend)
-        summary = evaluate(cfg, progress=False)
-        bar.update(n_episodes)
+        summary = evaluate(cfg, progress=False, on_done=bar.update)  # the bar moves as episode groups finish
         results.append({"name": row.name, "checkpoint": cfg.checkpoint, "score": summary.to_json()})
     torch.set_num_threads(threads)
     loaded: dict[str, tuple[Any, torch.Tensor]] = {}
@@ -243,14 +234,14 @@ def compare(
         ckpt = res["checkpoint"]
         if ckpt not in loaded:
             policy = load_policy_any(ckpt, trust_pickle)
-            loaded[ckpt] = (policy, observation_sample(policy))
+            loaded[ckpt] = (policy, observation_sample(policy, dataset=dataset))
         policy, obs = loaded[ckpt]
         calls = latency_calls if row.spec.kind == "rti" or (row.spec.num_inference_steps or 100) < 50 else max(20, latency_calls // 5)
         res["latency"] = bench(policy, [row.spec], batches=(1,), backend=backend, n_calls=calls, warmup=5, obs=obs)[0]
         bar.update(1)
     bar.close()
-    dp = next((r["latency"]["pred_ms_median"] for r, row in zip(results, rows) if row.name.startswith("DP")), None)
-    for res in results:  # no speed-up column without a DP row to measure it against
+    dp = next((r["latency"]["pred_ms_median"] for r, row in zip(results, rows) if row.reference), None)
+    for res in results:  # no speed-up column without a reference row to measure it against
         res["speedup_vs_dp"] = None if dp is None else dp / res["latency"]["pred_ms_median"]
     return results
 

@@ -11,7 +11,6 @@ The rollouts are rtidp.evaluate.rollout.run_group's, watched by a CanTrace (an E
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing as mp
 import time
@@ -23,29 +22,15 @@ import numpy as np
 import torch
 
 from rtidp.sampling.factory import SamplerSpec
+from rtidp.validate import int_list, positive_int
 
 LIFT_M = 0.02  # a lift below 2 cm counts as a missed grasp
 CAN_Z, CAN_TO_EEF = 2, slice(7, 10)  # indices in the can_lowdim observation (Can_pos first, then Can_quat, ...)
 
 CATEGORIES = ("success", "no-close", "missed", "in-bin", "elsewhere")
-HEADER = """# Can: how episodes fail
-
-Written by `python scripts/can_failure_modes.py --summarise results/robomimic_can/failure_modes` from the run JSONs
-beside this file (each made by the same script; its arguments are stored in the JSON). Machine: x86_64 CPU, 2 cores.
-Seeds 300000.. are used by neither the step-list search (200000..) nor the results table (100000..).
-Categories: see the script's docstring; "in-bin" episodes end with the can in its bin but the gripper still at it
-(robosuite's success check needs it gone). "not split": runs made before in-bin and elsewhere were told apart.
-A flip is a sign change of the executed gripper command. Runs that name runs/can{,_scale}/policy.safetensors used
-files byte-identical to checkpoints/can{,_scale}.safetensors.
-
-"""
-
-
 def parse_step_text(steps: str | Sequence[int]) -> tuple[int, ...]:
     """'2,1,0' (as the script's --rti-steps and its stored arguments hold it) or a list -> (2, 1, 0)."""
-    if isinstance(steps, str):
-        return tuple(int(k) for k in steps.split(",") if k.strip())
-    return tuple(int(k) for k in steps)
+    return int_list(steps) if isinstance(steps, str) else tuple(int(k) for k in steps)
 
 
 @dataclass(frozen=True)
@@ -68,22 +53,27 @@ class DiagnosticSettings:
         object.__setattr__(self, "rti_steps", parse_step_text(self.rti_steps))
         self.spec()  # validates the sampler fields
         for name in ("n_action_steps", "episodes", "max_steps", "workers"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} (--{name.replace('_', '-')}) must be an integer >= 1, got {v!r}")
+            positive_int(f"{name} (--{name.replace('_', '-')})", getattr(self, name))
 
     @classmethod
-    def from_args(cls, args: argparse.Namespace | Any) -> "DiagnosticSettings":
+    def from_args(cls, args: Any) -> "DiagnosticSettings":
         """From the script's arguments (any object with the fields as attributes; extra ones are ignored)."""
         names = cls.__dataclass_fields__
         return cls(**{k: getattr(args, k) for k in names if hasattr(args, k)})
 
     def spec(self) -> SamplerSpec:
-        return SamplerSpec(self.sampler, self.num_inference_steps, self.rti_steps, guess=self.guess,
-                           clip_factor=self.clip_factor)
+        return sampler_of(self.sampler, self.num_inference_steps, self.rti_steps, self.guess, self.clip_factor)
 
     def seeds(self) -> list[int]:
         return list(range(self.seed_start, self.seed_start + self.episodes))
+
+
+def sampler_of(kind: str, num_inference_steps: int | None, rti_steps: Sequence[int], guess: str,
+               clip_factor: float | None) -> SamplerSpec:
+    """The script's sampler arguments as a spec (its RTI runs execute `n_action_steps` actions, one by default)."""
+    if kind != "rti":
+        return SamplerSpec(kind, num_inference_steps)
+    return SamplerSpec(kind, num_inference_steps, tuple(rti_steps), guess=guess, clip_factor=clip_factor, execute="one")
 
 
 def episode_category(success: bool, closed: bool, lift: float, in_bin: bool) -> str:
@@ -120,10 +110,10 @@ class CanTrace:
         self.in_bin[i] = not env.sim_env.not_in_bin(self.last[i][:3], env.sim_env.object_id)
 
 
-def run(settings: DiagnosticSettings | argparse.Namespace, seeds: list[int]) -> list[dict[str, Any]]:
+def run(settings: "DiagnosticSettings | Any", seeds: list[int]) -> list[dict[str, Any]]:
     """Roll out one episode per seed side by side (one batched policy call per decision) and describe each.
 
-    `settings` may also be the script's argparse namespace (read through DiagnosticSettings.from_args)."""
+    `settings` may also be the script's parsed arguments (read through DiagnosticSettings.from_args)."""
     from rtidp.control import RTIController
     from rtidp.evaluate.rollout import EvalConfig, run_group
     from rtidp.model.checkpoint import load_policy
@@ -190,10 +180,10 @@ def policy_name(checkpoint: str) -> str:
 def row(summary: dict[str, Any]) -> str:
     """One markdown row: what ran and how its episodes ended."""
     a, eps = summary["args"], summary["episodes"]
-    spec = SamplerSpec(a["sampler"], a["num_inference_steps"], parse_step_text(a["rti_steps"]),
-                       guess=a.get("guess", "raw"), clip_factor=a["clip_factor"])
+    spec = sampler_of(a["sampler"], a["num_inference_steps"], parse_step_text(a["rti_steps"]), a.get("guess", "raw"),
+                      a["clip_factor"])
     label = "DP (DDPM-100)" if a["sampler"] == "ddpm" and not a["num_inference_steps"] else spec.label
-    k = spec.rti_steps[0]
+    k = spec.rti_steps[0] if spec.rti_steps else 0
     if a["sampler"] == "rti" and len(spec.rti_steps) > 3 and list(spec.rti_steps) == list(range(k, -1, -1)):
         label = label.replace(",".join(map(str, spec.rti_steps)), f"{k}..0")
     counts = {c: sum(e["category"] == c for e in eps) for c in CATEGORIES}

@@ -60,6 +60,8 @@ def summarise(cfg: "EvalConfig", results: list[EpisodeGroup], discrete_strategy:
         "torch": torch.__version__,
         "episodes": [dict(e.__dict__) for e in episodes],
         "nfe_histogram": {str(k): hist[k] for k in sorted(hist)},
+        "backend": cfg.backend,
+        "backend_used": ",".join(sorted({r.backend_used for r in results if r.backend_used})) or None,
     })
 
 

@@ -24,6 +24,7 @@ class EpisodeGroup:
     nfes: list[float]  # network evaluations per environment of the same predictions
     batch: int
     nfe_counts: dict[int, int] = field(default_factory=dict)  # env predictions by their network evaluations
+    backend_used: str | None = None  # what ran the network (the controller's word: a backend may fall back)
 
 
 @dataclass
@@ -58,6 +59,8 @@ class EvalSummary:
     episodes: list[dict[str, Any]] = field(default_factory=list)
     eval_wall_time_s: float | None = None
     nfe_histogram: dict[str, int] = field(default_factory=dict)  # every env prediction (first ones too) by its NFE
+    backend: str | None = None  # the backend asked for
+    backend_used: str | None = None  # what ran (differs where the asked one fell back; rtidp.deploy.compiled)
 
     @property
     def mean_steps(self) -> float:

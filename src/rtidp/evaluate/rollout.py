@@ -10,10 +10,11 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing as mp
 import os
+import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Callable, Protocol
 
 import numpy as np
 import torch
@@ -27,7 +28,8 @@ from rtidp.evaluate.results import EpisodeGroup, EpisodeResult, EvalSummary
 from rtidp.interop import load_policy_any
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.sampling.factory import SamplerSpec
-from rtidp.tasks import PUSHT_TASKS
+from rtidp.tasks import PUSHT_TASKS, START_STATES
+from rtidp.validate import nonneg_int, positive_int
 
 
 @dataclass
@@ -39,7 +41,7 @@ class EvalConfig:
     n_episodes: int = 50
     seed_start: int = 100000
     max_steps: int | None = None  # None: the task's own cap (Push-T 300, Lift/Can 400)
-    n_action_steps: int | None = 8  # actions executed per prediction (None: 1 for RTI, else the policy's own)
+    n_action_steps: int | None = None  # actions per prediction (None: sampler.default_n_action_steps of the policy's own)
     workers: int = 2
     batch: int = 1
     start: str = "dp"
@@ -52,10 +54,8 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         def positive(name: str, v: object, low: int = 1, optional: bool = False) -> None:
-            if optional and v is None:
-                return
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
+            if not (optional and v is None):
+                (positive_int if low else nonneg_int)(name, v)
 
         positive("n_episodes (--episodes)", self.n_episodes)
         positive("seed_start (--seed-start)", self.seed_start, 0)
@@ -68,8 +68,8 @@ class EvalConfig:
         positive("video_episodes (--video-episodes)", self.video_episodes, 0)
         if self.backend not in CONTROLLER_BACKENDS:
             raise ValueError(f"backend must be one of {CONTROLLER_BACKENDS}, got {self.backend!r}")
-        if self.start not in ("dp", "gym"):
-            raise ValueError(f"start must be 'dp' or 'gym', got {self.start!r}")
+        if self.start not in START_STATES:
+            raise ValueError(f"start must be one of {START_STATES}, got {self.start!r}")
 
     def seeds(self) -> list[int]:
         return list(range(self.seed_start, self.seed_start + self.n_episodes))
@@ -147,7 +147,7 @@ def run_group(policy: DiffusionPolicy, controller: RTIController, seeds: list[in
             observer.finish(i, env)
         env.close()
     episodes = [EpisodeResult(s, float(scores[i]), bool(scores[i] >= 1.0), int(steps[i])) for i, s in enumerate(seeds)]
-    return EpisodeGroup(episodes, latencies, nfes, n, nfe_counts)
+    return EpisodeGroup(episodes, latencies, nfes, n, nfe_counts, getattr(controller, "backend_used", None))
 
 
 def write_video(path: Path, frames: list[np.ndarray], fps: int = 10) -> None:
@@ -173,6 +173,12 @@ def _init_worker(cfg: EvalConfig) -> None:
         _WORKER.update(error=e)
 
 
+def _init_pool_worker(cfg: EvalConfig) -> None:
+    """A pool worker: Ctrl-C is the parent's to handle (one line, not a traceback per worker), then _init_worker."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _init_worker(cfg)
+
+
 def _work(seeds: list[int]) -> EpisodeGroup:
     w = _WORKER
     if w.get("error") is not None:
@@ -182,11 +188,13 @@ def _work(seeds: list[int]) -> EpisodeGroup:
     return res
 
 
-def evaluate(cfg: EvalConfig, progress: bool = True) -> EvalSummary:
-    """Run all episodes and return their summary."""
+def evaluate(cfg: EvalConfig, progress: bool = True, on_done: Callable[[int], None] | None = None) -> EvalSummary:
+    """Run all episodes and return their summary. progress: a bar of its own; on_done: called with the number of
+    episodes of each finished group (a caller's own bar, as compare's)."""
     if cfg.n_episodes < 1:
         raise ValueError("n_episodes must be >= 1")
     policy = load_policy_any(cfg.checkpoint, cfg.trust_pickle)  # validate before spawning workers
+    cfg = dataclasses.replace(cfg, sampler=cfg.sampler.for_policy(policy.cfg))  # what the workers run, recorded as run
     RTIController.from_policy(policy, cfg.sampler, cfg.n_action_steps, backend="eager")  # sampler, action slice valid
     from rtidp.envs.registry import available_tasks
 
@@ -212,12 +220,16 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> EvalSummary:
         for g in groups:
             results.append(_work(g))
             bar.update(len(g))
+            if on_done is not None:
+                on_done(len(g))
     else:
         ctx = mp.get_context("spawn")
-        with ctx.Pool(min(cfg.workers, len(groups)), initializer=_init_worker, initargs=(cfg,)) as pool:
+        with ctx.Pool(min(cfg.workers, len(groups)), initializer=_init_pool_worker, initargs=(cfg,)) as pool:
             for r in pool.imap_unordered(_work, groups):
                 results.append(r)
                 bar.update(len(r.episodes))
+                if on_done is not None:
+                    on_done(len(r.episodes))
     bar.close()
     summary = summarise(cfg, results, discrete_strategy(policy, cfg.sampler))
     summary.eval_wall_time_s = round(time.perf_counter() - t0, 1)

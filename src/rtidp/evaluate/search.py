@@ -10,9 +10,7 @@ injectable (default: rtidp.evaluate.rollout.evaluate), which is how the bisectio
 
 from __future__ import annotations
 
-import json
-import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -21,10 +19,11 @@ from rtidp.evaluate.results import EvalSummary
 from rtidp.evaluate.rollout import EvalConfig, evaluate, group_per_worker
 from rtidp.sampling.factory import SamplerSpec
 from rtidp.sampling.rti import parse_steps
+from rtidp.sampling.specfile import save_spec
+from rtidp.validate import finite_nonneg, int_list, nonneg_int, positive_int, positive_number
 
 DEFAULT_KS = (0, 1, 2, 4, 6, 9, 12, 15, 18)  # candidate K': lists [K'..0]
-DP_SPEC = SamplerSpec("ddpm")  # the reference: DDPM-100 ...
-DP_ACTIONS = 8  # ... executing 8 actions per prediction
+DP_SPEC = SamplerSpec("ddpm")  # the reference: the policy's full DDPM denoise, executing its own chunk
 MET_EPS = 1e-9  # success rates are ratios of episode counts: compare with a little slack
 
 Evaluator = Callable[[EvalConfig], EvalSummary]
@@ -51,7 +50,7 @@ def parse_candidates(text: str) -> tuple[StepList, ...]:
         if not part.strip():
             continue
         try:
-            steps = [int(x) for x in part.split(",") if x.strip()]
+            steps = list(int_list(part))
         except ValueError:
             raise ValueError(f"candidate {part.strip()!r} is not a comma-separated list of integers") from None
         out.append(tuple(parse_steps(steps, max(steps, default=0) + 1)))
@@ -82,8 +81,9 @@ class SearchSettings:
     episodes: int = 50
     tolerance: float = 0.05  # a list meets the target when its success >= DP's - tolerance
     max_steps: int | None = None  # episode cap (None: the task's)
-    clip_factor: float | None = None  # RTI-clip's snap of the guess's discrete dims (None: no clip)
-    n_action_steps: int = 1  # actions per RTI prediction
+    clip_factor: float | None = None  # RTI-clip's factor (None: the base spec's, bound to the policy when evaluated)
+    n_action_steps: int | None = None  # actions per RTI prediction (None: base.default_n_action_steps, the policy's)
+    base: SamplerSpec = field(default_factory=SamplerSpec.default)  # the warm start whose step list is searched
     workers: int = 2
     cache: Path | None = None  # JSON-lines record of finished evaluations (None: in memory only)
     trust_pickle: bool = False
@@ -101,27 +101,27 @@ class SearchSettings:
         object.__setattr__(self, "candidates", tuple(lists))
         if self.cache is not None:
             object.__setattr__(self, "cache", Path(self.cache))
-        for name, low in (("episodes", 1), ("seed_start", 0), ("n_action_steps", 1), ("workers", 1)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise ValueError(f"{name} (--{name.replace('_', '-')}) must be an integer >= {low}, got {v!r}")
-        for name, flag in (("max_steps", "--max-steps"), ("threads_per_worker", "--threads")):
-            m = getattr(self, name)
-            if m is not None and (isinstance(m, bool) or not isinstance(m, int) or m < 1):
-                raise ValueError(f"{name} ({flag}) must be an integer >= 1, got {m!r}")
-        t = self.tolerance
-        if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t) or t < 0:
-            raise ValueError(f"tolerance (--tolerance) must be a finite number >= 0, got {t!r}")
-        c = self.clip_factor
-        if c is not None and (isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c) or c <= 0):
-            raise ValueError(f"clip_factor (--clip-factor) must be a positive number, got {c!r}")
+        positive_int("episodes (--episodes)", self.episodes)
+        nonneg_int("seed_start (--seed-start)", self.seed_start)
+        positive_int("workers (--workers)", self.workers)
+        for name, flag in (("n_action_steps", "--n-action-steps"), ("max_steps", "--max-steps"),
+                           ("threads_per_worker", "--threads")):
+            if getattr(self, name) is not None:
+                positive_int(f"{name} ({flag})", getattr(self, name))
+        finite_nonneg("tolerance (--tolerance)", self.tolerance)
+        if self.clip_factor is not None:
+            positive_number("clip_factor (--clip-factor)", self.clip_factor)
+        if self.base.kind != "rti":
+            raise ValueError(f"the searched sampler must be an rti spec, got {self.base.kind!r}")
 
     def ordered(self) -> tuple[StepList, ...]:
         """The distinct candidates sorted by NFE (list length), ties by the lists themselves."""
         return tuple(sorted(set(self.candidates), key=lambda s: (len(s), s)))
 
     def rti_spec(self, steps: StepList) -> SamplerSpec:
-        return SamplerSpec("rti", rti_steps=tuple(steps), clip_factor=self.clip_factor)
+        """The base warm start with this step list (and --clip-factor, if given): only the steps change."""
+        clip = self.base.clip_factor if self.clip_factor is None else self.clip_factor
+        return replace(self.base, rti_steps=tuple(steps), clip_factor=clip)
 
 
 @dataclass(frozen=True)
@@ -149,9 +149,7 @@ class Evaluation:
 
     @classmethod
     def from_record(cls, r: dict[str, Any], from_cache: bool = True) -> "Evaluation":
-        spec = dict(r["spec"])
-        spec["rti_steps"] = tuple(spec.get("rti_steps", (2, 1, 0)))
-        return cls(r["checkpoint"], SamplerSpec(**spec), int(r["n_action_steps"]), float(r["success_rate"]),
+        return cls(r["checkpoint"], SamplerSpec.from_dict(r["spec"]), int(r["n_action_steps"]), float(r["success_rate"]),
                    r.get("nfe"), float(r["mean_steps"]), r.get("wall_s"), from_cache)
 
 
@@ -167,11 +165,24 @@ class SearchResult:
     settings: SearchSettings
     candidates: tuple[StepList, ...] = field(default=())
 
+    def chosen_evaluation(self) -> Evaluation | None:
+        return next((e for e in self.evaluated if e.steps == self.chosen), None)
+
+    def evaluated_spec(self) -> SamplerSpec:
+        """The chosen list's spec as it was evaluated (bound to the policy), else as the settings build it."""
+        e = self.chosen_evaluation()
+        return e.sampler if e is not None else self.settings.rti_spec(self.chosen)
+
+    def n_action_steps(self) -> int | None:
+        e = self.chosen_evaluation()
+        return e.n_action_steps if e is not None else self.settings.n_action_steps
+
     def to_json(self) -> dict[str, Any]:
         s = self.settings
         return {
             "rti_steps": list(self.chosen), "met": self.met, "target": self.target, "tolerance": s.tolerance,
-            "clip_factor": s.clip_factor, "n_action_steps": s.n_action_steps, "checkpoint": s.checkpoint,
+            "clip_factor": self.evaluated_spec().clip_factor, "n_action_steps": self.n_action_steps(),
+            "checkpoint": s.checkpoint, "base": s.base.to_dict(),
             "seed_start": s.seed_start, "episodes": s.episodes, "max_steps": s.max_steps,
             "candidates": [list(c) for c in self.candidates], "dp": self.dp.record(),
             "evaluated": [{"rti_steps": list(e.steps), "success_rate": e.success, "nfe": e.nfe,
@@ -185,7 +196,7 @@ def evaluation_key(checkpoint: str, spec: SamplerSpec, n_action_steps: int, epis
     return eval_key(checkpoint, spec.to_dict(), n_action_steps, episodes, seed_start, max_steps)
 
 
-def evaluate_cached(settings: SearchSettings, checkpoint: str, spec: SamplerSpec, n_action_steps: int,
+def evaluate_cached(settings: SearchSettings, checkpoint: str, spec: SamplerSpec, n_action_steps: int | None,
                     cache: EvalCache, evaluator: Evaluator = quiet_evaluate) -> Evaluation:
     """One evaluation on the settings' seeds, from the cache if it was run before, else run and recorded."""
     key = evaluation_key(checkpoint, spec, n_action_steps, settings.episodes, settings.seed_start, settings.max_steps)
@@ -196,7 +207,9 @@ def evaluate_cached(settings: SearchSettings, checkpoint: str, spec: SamplerSpec
                      batch=group_per_worker(settings.episodes, settings.workers), max_steps=settings.max_steps,
                      trust_pickle=settings.trust_pickle, threads_per_worker=settings.threads_per_worker)
     s = evaluator(cfg)
-    ev = Evaluation(checkpoint, spec, n_action_steps, s.success_rate, s.nfe_per_prediction, s.mean_steps,
+    ran = SamplerSpec.from_dict(s.sampler_spec) if s.sampler_spec else spec  # as bound to the policy
+    n = s.n_action_steps if s.n_action_steps is not None else n_action_steps
+    ev = Evaluation(checkpoint, ran, n, s.success_rate, s.nfe_per_prediction, s.mean_steps,
                     s.eval_wall_time_s, from_cache=False)
     cache.put(key, ev.record())
     return ev
@@ -204,8 +217,8 @@ def evaluate_cached(settings: SearchSettings, checkpoint: str, spec: SamplerSpec
 
 def dp_reference(settings: SearchSettings, evaluator: Evaluator = quiet_evaluate,
                  checkpoint: str | None = None) -> Evaluation:
-    """DP's (DDPM-100, 8 actions) success on the settings' seeds; `checkpoint` defaults to the settings'."""
-    return evaluate_cached(settings, checkpoint or settings.checkpoint, DP_SPEC, DP_ACTIONS, EvalCache(settings.cache),
+    """DP's success (its full denoise, its own chunk) on the settings' seeds; `checkpoint` defaults to the settings'."""
+    return evaluate_cached(settings, checkpoint or settings.checkpoint, DP_SPEC, None, EvalCache(settings.cache),
                            evaluator)
 
 
@@ -270,11 +283,8 @@ def format_search(result: SearchResult) -> str:
 
 
 def save_search(result: SearchResult, path: str | Path, num_train_timesteps: int) -> None:
-    """Write the result as JSON that rtidp.theory.tune.load_steps (`rtidp eval --rti-steps-file`) reads."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    spec = result.settings.rti_spec(result.chosen)
-    payload = {**result.to_json(), "num_train_timesteps": int(num_train_timesteps),
-               "sampler": {"guess": spec.guess, "clip_factor": spec.clip_factor},
-               "n_action_steps": result.settings.n_action_steps}
-    path.write_text(json.dumps(payload, indent=2) + "\n")
+    """Write the chosen warm start as a sampler file (rtidp.sampling.specfile; `rtidp eval --rti-steps-file`), with
+    every evaluation."""
+    spec = result.evaluated_spec()
+    report = {k: v for k, v in result.to_json().items() if k not in ("rti_steps", "n_action_steps")}
+    save_spec(path, spec, result.n_action_steps(), num_train_timesteps, **report)

@@ -26,9 +26,10 @@ def observation_sensitivity(policy: Any, spec: SamplerSpec, n_pairs: int = 32, s
     n_executed: actions run since the previous chunk (the warm start's shift): 1 closed loop, 8 for a chunk of 8."""
     if spec.kind != "rti":
         raise ValueError("observation sensitivity is a property of RTI warm starts (sampler kind 'rti')")
-    spec.check_method(policy.method)
+    spec = spec.for_policy(policy.cfg)
+    policy.kind.check_spec(spec)
     if obs is None:
-        from rtidp.evaluate.compare import observation_sample
+        from rtidp.evaluate.observations import observation_sample
 
         obs = observation_sample(policy, 2 * n_pairs, seed)
     a, b = obs[:n_pairs], obs[n_pairs : 2 * n_pairs]

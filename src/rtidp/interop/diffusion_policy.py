@@ -12,15 +12,20 @@ has in memory, keeping its `predict_action(obs_dict)` / `reset()` interface.
 from __future__ import annotations
 
 import pickle
+from dataclasses import replace
 from pathlib import Path
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any
 
 import torch
+from diffusers import DDIMScheduler
 
 from rtidp.config import DataConfig, ModelConfig, NoiseConfig, PolicyConfig
 from rtidp.interop.safe_pickle import UnsafePickleError, load_checkpoint, to_plain
 from rtidp.model.checkpoint import CheckpointError, check_normalizers, load_network
 from rtidp.model.policy import DiffusionPolicy
+
+if TYPE_CHECKING:
+    from rtidp.sampling.factory import SamplerSpec
 
 LOWDIM_UNET = "DiffusionUnetLowdimPolicy"
 IMAGE_POLICIES = ("DiffusionUnetHybridImagePolicy", "DiffusionUnetImagePolicy", "DiffusionUnetVideoPolicy",
@@ -170,9 +175,13 @@ class DPPolicyRTI:
     global-conditioning U-Net policies (DiffusionUnetLowdimPolicy with obs_as_global_cond) are supported.
     """
 
-    def __init__(self, dp_policy: Any, steps: Sequence[int] = (2, 1, 0), n_action_steps: int | None = None,
-                 generator: torch.Generator | None = None, **controller_kw: Any) -> None:
+    def __init__(self, dp_policy: Any, spec: "SamplerSpec | None" = None, n_action_steps: int | None = None,
+                 generator: torch.Generator | None = None) -> None:
+        """spec: the sampler (None: SamplerSpec.default(), as every entry point; an RTI spec's first prediction is
+        the wrapped policy's own scheduler and step count). n_action_steps None: spec.default_n_action_steps of the
+        policy's own n_action_steps."""
         from rtidp.control.controller import RTIController
+        from rtidp.sampling.factory import SamplerSpec
 
         for attr in ("model", "normalizer", "noise_scheduler", "horizon", "n_obs_steps", "action_dim"):
             if not hasattr(dp_policy, attr):
@@ -183,7 +192,11 @@ class DPPolicyRTI:
         self.policy = dp_policy
         To = int(dp_policy.n_obs_steps)
         start = To - 1 if getattr(dp_policy, "oa_step_convention", False) else To
-        n = int(dp_policy.n_action_steps if n_action_steps is None else n_action_steps)
+        spec = SamplerSpec.default() if spec is None else spec
+        own = getattr(dp_policy, "num_inference_steps", None)
+        if spec.kind == "rti" and spec.first_kind == "ddpm" and spec.num_inference_steps is None and own is not None:
+            first = "ddim" if isinstance(dp_policy.noise_scheduler, DDIMScheduler) else "ddpm"
+            spec = replace(spec, first_kind=first, num_inference_steps=int(own))
         model = dp_policy.model
 
         def eps(x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
@@ -197,10 +210,11 @@ class DPPolicyRTI:
             return dp_policy.normalizer["action"].unnormalize(chunk)
 
         self.controller = RTIController(
-            eps, dp_policy.noise_scheduler, To, int(dp_policy.horizon), int(dp_policy.action_dim), steps, n,
-            obs_to_cond, chunk_to_action, action_start=start, generator=generator,
-            **{"first_steps": getattr(dp_policy, "num_inference_steps", None), **controller_kw},
+            eps, dp_policy.noise_scheduler, To, int(dp_policy.horizon), int(dp_policy.action_dim), spec, n_action_steps,
+            obs_to_cond, chunk_to_action, policy_n_action_steps=int(dp_policy.n_action_steps), action_start=start,
+            generator=generator,
         )
+        self.spec = self.controller.spec
 
     @property
     def device(self) -> torch.device:

@@ -154,7 +154,8 @@ def load_lerobot_policy(folder: str | Path, task: str | None = None) -> Diffusio
     pcfg = PolicyConfig(
         task=task,
         data=DataConfig(path=None, horizon=int(cfg["horizon"]), n_obs_steps=To,
-                        n_action_steps=int(cfg["n_action_steps"]), action_start=To - 1, obs_index=obs_index),
+                        n_action_steps=int(cfg["n_action_steps"]), action_start=To - 1, obs_index=obs_index,
+                        obs_features=tuple(dims.items())),  # LeRobot's names and order
         model=ModelConfig(obs_dim=obs_dim, action_dim=action_dim, down_dims=tuple(int(d) for d in cfg["down_dims"]),
                           kernel_size=int(cfg.get("kernel_size", 5)), n_groups=int(cfg.get("n_groups", 8)),
                           diffusion_step_embed_dim=int(cfg.get("diffusion_step_embed_dim", 128)),

@@ -12,15 +12,13 @@ from torch import nn
 
 from rtidp.config import PolicyConfig
 from rtidp.data.normalize import MinMaxNormalizer
+from rtidp.kinds import PolicyKind, kind_of
 from rtidp.model.unet1d import ConditionalUnet1D
 from rtidp.model.vision import ObsEncoder
 from rtidp.sampling.base import EpsFn
 from rtidp.sampling.full import FullSampler
 from rtidp.sampling.noise import ddpm_scheduler
 from rtidp.sampling.discrete import scale_dims, snap, unscale_dims
-from rtidp.sampling.streaming import PositionDDPM, training_levels
-
-TIME_COND = {"dp": "step", "sdp": "per_position", "cp": "step_stop"}  # how each method's network sees time
 
 
 class DiffusionPolicy(nn.Module):
@@ -29,14 +27,13 @@ class DiffusionPolicy(nn.Module):
     def __init__(self, cfg: PolicyConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        self.model = ConditionalUnet1D.from_config(cfg.model, cfg.data.n_obs_steps, TIME_COND[cfg.method],
-                                                   cfg.data.horizon if cfg.method == "sdp" else None,
-                                                   cond_dim_per_step=cfg.cond_dim_per_step)
+        kind = kind_of(cfg)
+        self.model = ConditionalUnet1D.from_config(cfg.model, cfg.data.n_obs_steps, kind.time_cond,
+                                                   kind.embed_horizon(cfg), cond_dim_per_step=cfg.cond_dim_per_step)
         self.obs_encoder = ObsEncoder(cfg.vision) if cfg.vision.encoder else None
         self.obs_normalizer = MinMaxNormalizer(cfg.model.obs_dim)
         self.action_normalizer = MinMaxNormalizer(cfg.model.action_dim)
         self.noise_scheduler = ddpm_scheduler(cfg.noise)
-        self.position_ddpm = PositionDDPM(cfg.noise) if cfg.method == "sdp" else None
 
     @property
     def horizon(self) -> int:
@@ -125,8 +122,12 @@ class DiffusionPolicy(nn.Module):
 
     @property
     def method(self) -> str:
-        """dp, sdp or cp (rtidp.config.METHODS): which samplers the network serves."""
+        """The policy's kind by name (rtidp.kinds): which samplers the network serves."""
         return self.cfg.method
+
+    @property
+    def kind(self) -> PolicyKind:
+        return kind_of(self.cfg)
 
     def eps(self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor,
             stop: torch.Tensor | None = None) -> torch.Tensor:
@@ -144,24 +145,14 @@ class DiffusionPolicy(nn.Module):
         return self.model(sample, timestep, global_cond)
 
     def compute_loss(self, obs: torch.Tensor, action: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Epsilon-prediction MSE on a batch of raw windows obs (B, T, O), action (B, T, A): one level per sample
-        (DP), or SDP's per-position levels. Consistency students train through rtidp.train.consistency."""
+        """Epsilon-prediction MSE on a batch of raw windows obs (B, T, O), action (B, T, A), at the levels the kind
+        draws (DP: one per sample; SDP: per position). A kind with another objective says so (kind.objective)."""
         if self.inpaint:
             raise NotImplementedError("training obs-inpainting policies is not supported; use obs_as_global_cond")
-        if self.method == "cp":
-            raise ValueError("a Consistency Policy student trains against its teacher: rtidp.train.consistency.CTMObjective")
         naction = self.to_model_space(action)
         cond = self.window_cond(obs, generator)
         noise = torch.randn(naction.shape, generator=generator, dtype=naction.dtype)
-        n_train = self.noise_scheduler.config.num_train_timesteps
-        if self.method == "sdp":
-            d = self.cfg.data
-            t = training_levels(naction.shape[0], d.horizon, d.n_obs_steps, d.n_action_steps, n_train,
-                                self.cfg.sdp.constant_weight, generator)
-            noisy = self.position_ddpm.add_noise(naction, noise, t)  # type: ignore[union-attr]
-        else:
-            t = torch.randint(0, n_train, (naction.shape[0],), generator=generator)
-            noisy = self.noise_scheduler.add_noise(naction, noise, t)
+        noisy, t = self.kind.noisy_levels(self, naction, noise, generator)
         return F.mse_loss(self.model(noisy, t, cond), noise)
 
     @torch.no_grad()

@@ -191,7 +191,7 @@ class TimesTraced:
 
     def __init__(self, policy: DiffusionPolicy, optimize: bool = False, atol: float = 1e-5) -> None:
         self.policy = policy
-        self.stop = policy.method == "cp"
+        self.stop = policy.kind.time_cond == "step_stop"  # a stop-time input beside the time
         self.fn = frozen_trace(policy.model, self._example(1), optimize)
         g = torch.Generator().manual_seed(0)
         with torch.inference_mode():

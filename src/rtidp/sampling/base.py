@@ -1,10 +1,40 @@
-"""The function every sampler calls: the epsilon network."""
+"""What every sampler calls (the network, EpsFn) and what the controller calls on a sampler (Sampler, WarmSampler)."""
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Protocol, runtime_checkable
 
 import torch
 
-EpsFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
-"""eps(sample (B, T, A), timestep (scalar long tensor), global_cond (B, C)) -> predicted noise (B, T, A)."""
+
+class EpsFn(Protocol):
+    """The network: eps(sample (B, T, A), timestep, global_cond (B, C), *extra) -> output (B, T, A).
+
+    timestep: a scalar long tensor (DP), a (B,) tensor, or (B, T) levels per position (SDP); extra: a Consistency
+    Policy's stop time (B,). Its output is the predicted noise (DP, SDP) or the student's F (CP)."""
+
+    def __call__(self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor,
+                 *extra: torch.Tensor) -> torch.Tensor: ...
+
+
+@runtime_checkable
+class Sampler(Protocol):
+    """A cold sampler: a whole chunk from fresh noise (an episode's first prediction, or every one)."""
+
+    @property
+    def nfe(self) -> int:
+        """Network evaluations per sample."""
+        ...
+
+    def sample(self, eps: EpsFn, global_cond: torch.Tensor, shape: tuple[int, int, int],
+               generator: torch.Generator | None = None) -> torch.Tensor: ...
+
+
+@runtime_checkable
+class WarmSampler(Protocol):
+    """A warm sampler: the next chunks from the previous ones, `n_executed` (B,) of whose actions ran since."""
+
+    def run(self, eps: EpsFn, prev: torch.Tensor, n_executed: int | torch.Tensor, cond: torch.Tensor,
+            generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(next chunks (B, T, A), network evaluations of each row (B,))."""
+        ...

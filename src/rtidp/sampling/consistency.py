@@ -20,6 +20,8 @@ import torch
 
 from rtidp.sampling.noise import Schedule, ddpm_scheduler
 
+SAMPLER = "cp"  # the SamplerSpec kind of this sampler
+
 CLEAN = -1
 SIGMA_DATA = 0.5  # CP's data_std
 StudentFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]

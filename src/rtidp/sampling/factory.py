@@ -1,95 +1,134 @@
-"""A small typed spec of how chunks are sampled, so workers, the CLI and the harness describe samplers alike."""
+"""SamplerSpec: the one typed description of how chunks are sampled, its named presets, and the one rule by which
+every entry point (RTIController, from_policy, DPPolicyRTI, tune_k, search-steps, the CLI, the export runner)
+turns "rti" into a concrete warm start.
+
+The rule. `SamplerSpec("rti", ...)` starts from the default preset, `SamplerSpec.default()` (re-noised guess,
+[30,15,7,3,0], the policy's own chunk executed per prediction); every field given replaces only that field: an
+explicit step list changes only the steps. Other starting points are named presets (`SamplerSpec.paper()`,
+`SamplerSpec.closed_loop()`; `PRESETS` by name). Bound to a policy (`spec.for_policy(cfg)`, done by every entry
+point that has the policy; `spec.bind(discrete)` where only the discrete dims are known), a spec that names no clip
+factor gets the policy's: RTI-clip with the factor its
+checkpoint declares (discrete.clip_factor), else the study's 10, for a policy with discrete dims trained on raw
+values; none otherwise (no discrete dims, or the 'scale' strategy).
+"""
 
 from __future__ import annotations
 
-import math
+import dataclasses
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
-from rtidp.sampling.consistency import ConsistencySampler
-from rtidp.sampling.full import FullSampler
+from rtidp.sampling import consistency, streaming
+from rtidp.sampling.full import KINDS as COLD_KINDS, FullSampler
 from rtidp.sampling.noise import Schedule
-from rtidp.sampling.rti import GUESS_MODES, STEP_KINDS, TAILS, WarmStart
-from rtidp.sampling.streaming import StreamingSampler
+from rtidp.sampling.names import EXECUTE, GUESS_MODES, PRESET_NAMES, STEP_KINDS, TAILS
+from rtidp.sampling.rti import WarmStart
+from rtidp.validate import finite_nonneg, positive_int, positive_number
 
 if TYPE_CHECKING:
-    from rtidp.config import PolicyConfig
+    from rtidp.config import DiscreteConfig, PolicyConfig
 
-KINDS = ("ddpm", "ddim", "rti", "sdp", "cp")
-METHOD_KINDS = {"dp": ("ddpm", "ddim", "rti"), "sdp": ("sdp",), "cp": ("cp",)}
-"""The samplers each kind of policy (PolicyConfig.method) can run."""
-BASELINE_KINDS = ("sdp", "cp")
-"""The samplers of the paper's baselines, each with a network of its own (not a DP's)."""
-EXECUTE = ("one", "chunk")  # RTI's actions per prediction when none is given: one, or the policy's own chunk
+KINDS = (*COLD_KINDS, "rti", streaming.SAMPLER, consistency.SAMPLER)
+STUDY_CLIP_FACTOR = 10.0
+"""RTI-clip's factor where a policy declares none: what the robomimic study measured (results/rti_study)."""
+
+RTI_DEFAULTS: dict[str, Any] = {"rti_steps": (30, 15, 7, 3, 0), "guess": "renoise", "step_kind": "ddpm",
+                                "first_kind": "ddpm", "tail": "repeat", "execute": "chunk"}
+"""The default preset's values of RTI's fields: what an "rti" spec holds where it names nothing else."""
+RTI_FIELDS = ("rti_steps", "guess", "step_kind", "first_kind", "clip_factor", "tail", "escalate", "escalate_steps",
+              "ensemble", "refresh", "execute")
+"""The fields that only RTI reads; None on the cold samplers."""
 
 
 @dataclass(frozen=True)
 class SamplerSpec:
-    """Which sampler to run.
+    """Which sampler to run (the module docstring says how an "rti" spec is completed).
 
-    ddpm / ddim: cold start with `num_inference_steps` (None: all train steps) at every prediction.
-    sdp: a Streaming Diffusion Policy's buffer (rtidp.sampling.streaming); cp: a Consistency Policy student with
-    `num_inference_steps` steps of its chain (None: 1; rtidp.sampling.consistency).
-    rti: warm start over `rti_steps`; `guess` raw|renoise; `step_kind` of the warm steps; the first
-    prediction of an episode by `first_kind` with `num_inference_steps`; `clip_factor` snaps the
-    guess's discrete dims (the policy's `discrete.dims`) to +-1/factor; `tail` fills the shifted chunk's end
-    (repeat|extrapolate); `escalate` + `escalate_steps`: adaptive RTI (a prediction whose first warm step
-    wants to move the plan by more than `escalate` is redone over the longer list, see WarmStart);
-    `ensemble`: temporal ensembling of the executed action over the last chunks (decay per step of age,
-    see RTIController); `refresh`: every refresh-th prediction is a full denoise again; `execute`: how many actions
-    run per prediction unless told ('one': fully closed loop; 'chunk': the policy's own n_action_steps).
+    ddpm / ddim: cold start with `num_inference_steps` (None: the policy's own, else all train steps) at every
+    prediction. sdp: a Streaming Diffusion Policy's buffer; cp: a Consistency Policy student with
+    `num_inference_steps` steps of its chain (None: 1).
+    rti: warm start over `rti_steps`; `guess` raw (the paper's) | renoise; `step_kind` of the warm steps; the first
+    prediction of an episode by `first_kind` with `num_inference_steps`; `clip_factor` snaps the guess's discrete
+    dims to +-1/factor; `tail` fills the shifted chunk's end (repeat | extrapolate); `escalate` + `escalate_steps`:
+    adaptive RTI (see WarmStart); `ensemble`: temporal ensembling of the executed action (decay per step of age,
+    see RTIController); `refresh`: every refresh-th prediction is a full denoise again; `execute`: actions per
+    prediction unless told ('one': fully closed loop; 'chunk': the policy's own n_action_steps).
     """
 
     kind: str = "ddpm"
     num_inference_steps: int | None = None
-    rti_steps: tuple[int, ...] = (2, 1, 0)
-    guess: str = "raw"
-    step_kind: str = "ddpm"
-    first_kind: str = "ddpm"
+    rti_steps: tuple[int, ...] | None = None
+    guess: str | None = None
+    step_kind: str | None = None
+    first_kind: str | None = None
     clip_factor: float | None = None
-    tail: str = "repeat"
+    tail: str | None = None
     escalate: float | None = None
     escalate_steps: tuple[int, ...] | None = None
     ensemble: float | None = None
     refresh: int | None = None
-    execute: str = "one"
+    execute: str | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise ValueError(f"unknown sampler {self.kind!r}; expected one of: {', '.join(KINDS)}")
-        k = self.num_inference_steps
-        if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 1):
-            raise ValueError(f"num_inference_steps must be a positive integer, got {k!r}")
-        if self.guess not in GUESS_MODES:
-            raise ValueError(f"guess must be one of {GUESS_MODES}, got {self.guess!r}")
-        for name in ("step_kind", "first_kind"):
-            if getattr(self, name) not in STEP_KINDS:
-                raise ValueError(f"{name} must be one of {STEP_KINDS}, got {getattr(self, name)!r}")
-        c = self.clip_factor
-        if c is not None and (isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c) or c <= 0):
-            raise ValueError(f"clip_factor must be a positive number, got {c!r}")
-        if self.tail not in TAILS:
-            raise ValueError(f"tail must be one of {TAILS}, got {self.tail!r}")
-        for name in ("escalate", "ensemble"):
-            v = getattr(self, name)
-            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0):
-                raise ValueError(f"{name} must be a non-negative number, got {v!r}")
+        if self.num_inference_steps is not None:
+            positive_int("num_inference_steps", self.num_inference_steps)
+        if self.kind != "rti":
+            given = [f for f in RTI_FIELDS if getattr(self, f) is not None]
+            if given:
+                raise ValueError(f"{', '.join(given)} only apply to the rti sampler (got {self.kind!r})")
+            return
+        for name, value in RTI_DEFAULTS.items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
+        object.__setattr__(self, "rti_steps", tuple(int(k) for k in self.rti_steps))  # type: ignore[union-attr]
+        for name, allowed in (("guess", GUESS_MODES), ("step_kind", STEP_KINDS), ("first_kind", STEP_KINDS),
+                              ("tail", TAILS), ("execute", EXECUTE)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.clip_factor is not None:
+            positive_number("clip_factor", self.clip_factor)
+        if self.escalate is not None:
+            finite_nonneg("escalate", self.escalate, allow_inf=True)
+        if self.ensemble is not None:
+            finite_nonneg("ensemble", self.ensemble)
         if (self.escalate is None) != (self.escalate_steps is None):
             raise ValueError("adaptive RTI needs both escalate (threshold) and escalate_steps (the longer list)")
         if self.escalate_steps is not None:
             object.__setattr__(self, "escalate_steps", tuple(int(k) for k in self.escalate_steps))
-        object.__setattr__(self, "rti_steps", tuple(int(k) for k in self.rti_steps))
-        if self.execute not in EXECUTE:
-            raise ValueError(f"execute must be one of {EXECUTE}, got {self.execute!r}")
-        r = self.refresh
-        if r is not None and (isinstance(r, bool) or not isinstance(r, int) or r < 1):
-            raise ValueError(f"refresh must be a positive integer, got {r!r}")
-        if self.kind == "sdp" and self.num_inference_steps is not None:
-            raise ValueError("SDP's network calls per prediction follow from its levels (Push-T: 50); "
-                             "num_inference_steps does not apply")
-        if self.kind != "rti" and (self.escalate is not None or self.ensemble is not None or self.tail != "repeat"
-                                   or self.refresh is not None or self.execute != "one"):
-            raise ValueError("tail, escalate, ensemble, refresh and execute only apply to the rti sampler")
+        if self.refresh is not None:
+            positive_int("refresh", self.refresh)
+
+    # ----- presets -----
+    @classmethod
+    def default(cls) -> "SamplerSpec":
+        """rtidp's RTI: the shifted chunk re-noised to K' = 30, 5 strided DDPM steps, the policy's chunk executed
+        (Push-T: DP's score, success 0.44 against DP's 0.57 on the confirmation seeds; results/rti_study)."""
+        return cls("rti")
+
+    @classmethod
+    def paper(cls) -> "SamplerSpec":
+        """The paper's RTI: the shifted chunk as the sample at K' = 2 (raw guess), 3 DDPM steps, one action."""
+        return cls("rti", rti_steps=(2, 1, 0), guess="raw", execute="one")
+
+    @classmethod
+    def closed_loop(cls) -> "SamplerSpec":
+        """The best fully closed-loop warm start of the study: re-noised [2,1,0], one action per prediction, every
+        16th prediction a fresh DDIM-10 denoise (3.4 NFE per prediction on average)."""
+        return cls("rti", rti_steps=(2, 1, 0), guess="renoise", execute="one", refresh=16, first_kind="ddim",
+                   num_inference_steps=10)
+
+    def for_policy(self, cfg: "PolicyConfig") -> "SamplerSpec":
+        """This spec bound to a policy: an RTI spec naming no clip factor gets the policy's (module docstring)."""
+        return self.bind(cfg.discrete)
+
+    def bind(self, discrete: "DiscreteConfig") -> "SamplerSpec":
+        """for_policy from the policy's discrete-action settings alone (a network given without an rtidp config)."""
+        d = discrete
+        if self.kind != "rti" or self.clip_factor is not None or not d.dims or d.scale_factor:
+            return self
+        return dataclasses.replace(self, clip_factor=d.clip_factor or STUDY_CLIP_FACTOR)
 
     def default_n_action_steps(self, policy_n_action_steps: int) -> int:
         """Actions executed per prediction when none is asked for: 1 for RTI with execute 'one' (fully closed loop),
@@ -111,65 +150,44 @@ class SamplerSpec:
                 extra += f",refresh{self.refresh}"
             if self.execute != "one":
                 extra += f",{self.execute}"
-            return f"rti[{','.join(map(str, self.rti_steps))}]-{self.guess}{kind}{extra}"
-        if self.kind == "cp":
-            return f"cp-{self.num_inference_steps or 1}"
+            return f"rti[{','.join(map(str, self.rti_steps))}]-{self.guess}{kind}{extra}"  # type: ignore[arg-type]
+        if self.kind == consistency.SAMPLER:
+            return f"{self.kind}-{self.num_inference_steps or 1}"
         return self.kind if self.num_inference_steps is None else f"{self.kind}-{self.num_inference_steps}"
 
-    def check_method(self, method: str) -> None:
-        """Refuse a sampler the policy's network cannot serve (e.g. DDPM on a CP student)."""
-        if self.kind not in METHOD_KINDS[method]:
-            raise ValueError(f"sampler {self.kind!r} does not run {method.upper()} policies; they run: "
-                             f"{', '.join(METHOD_KINDS[method])}")
-
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
+        """Every field (RTI's filled in for an rti spec): what result files and caches record."""
         return asdict(self)
 
-
-RTI_PAPER = SamplerSpec("rti", rti_steps=(2, 1, 0))
-"""The paper's RTI: the shifted chunk as the sample at K' = 2, three DDPM steps, one action per prediction."""
-RTI_CLOSED = SamplerSpec("rti", rti_steps=(2, 1, 0), guess="renoise", refresh=16, first_kind="ddim", num_inference_steps=10)
-"""The best fully closed-loop warm start found (results/rti_study): re-noised guess, and every 16th prediction a
-fresh DDIM-10 denoise; one action per prediction, 3.4 NFE per prediction on average."""
-RTI_CHUNKED = SamplerSpec("rti", rti_steps=(30, 15, 7, 3, 0), guess="renoise", execute="chunk")
-"""The policy's own chunk (Push-T: 8 actions) per prediction, warm-started from the previous chunk re-noised to
-K' = 30 and denoised in 5 strided DDPM steps: DP's success at 5 NFE (results/rti_study)."""
-RTI_DEFAULT = RTI_CHUNKED
-"""What `rtidp eval --sampler rti` and `RTIController.from_policy(policy)` run when told nothing else: the best
-configuration of the Push-T study (results/rti_study/README.md)."""
-
-
-def method_samplers(spec: SamplerSpec, cfg: "PolicyConfig") -> tuple[StreamingSampler | ConsistencySampler, StreamingSampler | None]:
-    """(first, warm) of the baselines: SDP's buffer serves both, CP's chain is every prediction's (no warm state)."""
-    spec.check_method(cfg.method)
-    d = cfg.data
-    if spec.kind == "sdp":
-        sdp = StreamingSampler(cfg.noise, d.horizon, d.n_obs_steps, d.n_action_steps)
-        return sdp, sdp
-    n = spec.num_inference_steps or 1
-    chain = cfg.cp.chain
-    if n > len(chain):
-        raise ValueError(f"the policy's chain (cp.chain) has {len(chain)} levels; {n} steps were asked for")
-    return ConsistencySampler(cfg.noise, chain[:n]), None
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "SamplerSpec":
+        """A spec from a dict of its fields (a rows file, a steps file's method, a cache record); unknown keys are
+        an error, lists become tuples, nulls mean "not given". A cold sampler's record may hold RTI's fields
+        filled (records from before they became optional): they are dropped, as it never reads them."""
+        if not isinstance(d, dict):
+            raise ValueError(f"a sampler must be an object of SamplerSpec fields, got {d!r}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        if unknown := sorted(set(d) - names):
+            raise ValueError(f"unknown sampler field(s) {unknown}; expected some of {sorted(names)}")
+        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if v is not None}
+        if kw.get("kind", "ddpm") != "rti":
+            kw = {k: v for k, v in kw.items() if k not in RTI_FIELDS}
+        return cls(**kw)
 
 
-def make_samplers(spec: SamplerSpec, cfg: "PolicyConfig") -> tuple[FullSampler | StreamingSampler | ConsistencySampler,
-                                                                   WarmStart | StreamingSampler | None]:
-    """(first, warm) of any spec on a policy of config `cfg`: the DP samplers, or the baselines' (method_samplers)."""
-    if spec.kind in BASELINE_KINDS:
-        return method_samplers(spec, cfg)
-    return make_first(spec, cfg.noise), make_warm(spec, cfg.noise, cfg.discrete.dims)
+PRESETS = dict(zip(PRESET_NAMES, (SamplerSpec.default, SamplerSpec.paper, SamplerSpec.closed_loop)))
+"""The named starting points of an RTI spec (the CLI's --preset)."""
 
 
 def make_first(spec: SamplerSpec, schedule: Schedule) -> FullSampler:
-    """The cold sampler: every prediction for ddpm/ddim, an episode's first for rti."""
+    """The cold sampler of a DP spec: every prediction for ddpm/ddim, an episode's first for rti."""
     kind = spec.first_kind if spec.kind == "rti" else spec.kind
-    return FullSampler(schedule, kind, spec.num_inference_steps)
+    return FullSampler(schedule, kind, spec.num_inference_steps)  # type: ignore[arg-type]
 
 
 def make_warm(spec: SamplerSpec, schedule: Schedule, discrete_dims: tuple[int, ...] = ()) -> WarmStart | None:
     """RTI's warm start, or None for the cold samplers."""
     if spec.kind != "rti":
         return None
-    return WarmStart(schedule, spec.rti_steps, spec.guess, spec.step_kind, discrete_dims, spec.clip_factor,
-                     spec.tail, spec.escalate, spec.escalate_steps)
+    return WarmStart(schedule, spec.rti_steps, spec.guess, spec.step_kind, discrete_dims, spec.clip_factor,  # type: ignore[arg-type]
+                     spec.tail, spec.escalate, spec.escalate_steps)  # type: ignore[arg-type]

@@ -7,6 +7,7 @@ from diffusers import DDPMScheduler
 
 from rtidp.sampling.base import EpsFn
 from rtidp.sampling.ddpm_step import DDPMStep
+from rtidp.validate import is_int
 from rtidp.sampling.noise import Schedule, ddim_scheduler, ddpm_scheduler, noise_config, num_train_timesteps
 
 KINDS = ("ddpm", "ddim")
@@ -25,7 +26,7 @@ class FullSampler:
         n_train = num_train_timesteps(schedule)
         own = noise_config(schedule).num_inference_steps
         k = num_inference_steps if num_inference_steps is not None else own or n_train
-        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= n_train:
+        if not is_int(k) or not 1 <= k <= n_train:
             raise ValueError(f"num_inference_steps must be an integer in [1, {n_train}], got {num_inference_steps!r}")
         self.kind = kind
         self.scheduler = ddpm_scheduler(schedule) if kind == "ddpm" else ddim_scheduler(schedule)

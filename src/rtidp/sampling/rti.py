@@ -19,10 +19,9 @@ from rtidp.sampling.base import EpsFn
 from rtidp.sampling.discrete import clip_guess
 from rtidp.sampling.full import step_fn
 from rtidp.sampling.noise import Schedule, ddim_scheduler, ddpm_scheduler, num_train_timesteps
+from rtidp.validate import finite_nonneg, positive_number
 
-GUESS_MODES = ("raw", "renoise")
-TAILS = ("repeat", "extrapolate")
-STEP_KINDS = ("ddpm", "ddim")
+from rtidp.sampling.names import GUESS_MODES, STEP_KINDS, TAILS  # noqa: E402  (re-exported)
 
 
 def _tail(chunk: torch.Tensor, n: int, tail: str) -> torch.Tensor:
@@ -122,12 +121,12 @@ class WarmStart:
             raise ValueError(f"unknown step kind {step_kind!r}; expected one of {STEP_KINDS}")
         if tail not in TAILS:
             raise ValueError(f"tail must be one of {TAILS}, got {tail!r}")
-        if clip_factor is not None and not (math.isfinite(clip_factor) and clip_factor > 0):
-            raise ValueError(f"clip_factor must be a positive number, got {clip_factor!r}")
+        if clip_factor is not None:
+            positive_number("clip_factor", clip_factor)
         if (escalate is None) != (escalate_steps is None):
             raise ValueError("adaptive RTI needs both escalate (a threshold) and escalate_steps (the longer list)")
-        if escalate is not None and not (not math.isnan(escalate) and escalate >= 0):
-            raise ValueError(f"escalate must be a non-negative number, got {escalate!r}")
+        if escalate is not None:
+            finite_nonneg("escalate", escalate, allow_inf=True)  # inf: never escalate
         n_train = num_train_timesteps(schedule)
         self.steps = parse_steps(steps, n_train)
         self.guess_mode = guess

@@ -16,6 +16,8 @@ import torch
 from rtidp.sampling.base import EpsFn
 from rtidp.sampling.noise import Schedule, ddpm_scheduler
 
+SAMPLER = "sdp"  # the SamplerSpec kind of this sampler
+
 
 def n_chunks(horizon: int, n_obs_steps: int, n_action_steps: int) -> int:
     """Complete chunks of Ta actions after the To - 1 observed steps."""

@@ -29,17 +29,16 @@ the candidate of lowest score, reported as not met):
 
 Pairs are consecutive windows whose every index advances by one (`consecutive_pairs`); edge-padded
 windows never qualify, so with diffusion_policy's padding (n_obs_steps > 1 or n_action_steps > 1) no pair
-spans two episodes. The guess is the paper's 'raw' one by default, or re-noised ('renoise'); either is written
-into the steps file with the list.
+spans two episodes. The warm start is the default preset's (re-noised guess) unless a spec says otherwise; it is
+written into the steps file with the list (rtidp.sampling.specfile).
 """
 
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterable, Sequence
+from typing import TYPE_CHECKING, Iterable, Sequence
 
 import numpy as np
 import torch
@@ -47,18 +46,16 @@ import torch
 from rtidp.data.dataset import WindowDataset
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.sampling.full import FullSampler
-from rtidp.sampling.rti import GUESS_MODES, WarmStart, parse_steps
+from rtidp.sampling.names import TUNE_CRITERIA
+from rtidp.sampling.rti import WarmStart
+from rtidp.sampling.specfile import save_spec
 from rtidp.theory.contraction import cumulative_factors, step_factors
 from rtidp.theory.lipschitz import estimate_lipschitz
 
 if TYPE_CHECKING:
     from rtidp.sampling.factory import SamplerSpec
 
-CRITERIA = ("empirical", "deviation", "bound", "local")
-
-
-class StepsFileError(ValueError):
-    """An RTI steps file is missing or does not hold a valid step list."""
+CRITERIA = TUNE_CRITERIA
 
 
 @dataclass(frozen=True)
@@ -92,7 +89,8 @@ class TuneResult:
     n_pairs: int
     num_train_timesteps: int
     table: list[KRow]
-    sampler: dict = field(default_factory=dict)  # the warm-start settings the table was made with (guess, tail, clip)
+    spec: "SamplerSpec | None" = None  # the warm start the table was made for, with the chosen list
+
 
     @property
     def k(self) -> int:
@@ -183,28 +181,28 @@ def tune_k(
     split: str = "val",
     n_iter: int = 10,
     n_lipschitz: int = 16,
-    clip_factor: float | None = None,
-    guess: str = "raw",
-    tail: str = "repeat",
+    spec: "SamplerSpec | None" = None,
 ) -> TuneResult:
     """Fill the K' table on up to `n_pairs` random consecutive pairs of the `split` windows and choose K'.
 
-    `clip_factor` snaps the guess's discrete dims as RTI-clip does (for policies trained on raw gripper values).
-    `guess` / `tail`: the warm start the table is for (rtidp.sampling.rti.WarmStart): with 'renoise' the empirical
-    error of K' denoises the guess re-noised to K' with the target run's start noise. Written into the steps file,
-    so `--rti-steps-file` runs the same warm start.
+    spec: the warm start the table is for (None: SamplerSpec.default(); bound to the policy, so a raw-gripper policy
+    gets RTI-clip): its guess (with 'renoise' the empirical error of K' denoises the guess re-noised to K' with the
+    target run's start noise), tail and clip factor. The result's spec is it with the chosen list and one action per
+    prediction (the pairs are one step apart); written into the steps file, so `--rti-steps-file` runs it.
 
     Cost in network calls at batch n_pairs: 3 x K (three full denoises) + sum(K' + 1) over candidates,
     plus 2 x (max K' + 1) power iterations of `n_iter` jvp+vjp at batch n_lipschitz for L_k and m_k.
     """
-    if policy.method != "dp":
-        raise ValueError(f"tune-k picks RTI's K' for DP policies; this is a {policy.method.upper()} policy")
+    from dataclasses import replace
+
+    from rtidp.sampling.factory import SamplerSpec
+
+    spec = (SamplerSpec.default() if spec is None else spec).for_policy(policy.cfg)
+    policy.kind.check_spec(spec)
     if policy.inpaint:
         raise NotImplementedError("tune-k does not support obs-inpainting policies (their sample holds observations too)")
     if criterion not in CRITERIA:
         raise ValueError(f"unknown criterion {criterion!r}; expected one of {CRITERIA}")
-    if guess not in GUESS_MODES:
-        raise ValueError(f"guess must be one of {GUESS_MODES}, got {guess!r}")
     if split not in ("val", "train"):
         raise ValueError(f"split must be 'val' or 'train', got {split!r}")
     n_train = policy.cfg.noise.num_train_timesteps
@@ -231,9 +229,9 @@ def tune_k(
 
     prev, _ = _denoise(sampler, policy, start_noise(0), cond_t, full, 3 * seed)
     # the raw guess RTI builds after one executed action (RTI-clip's snap of discrete dims if asked)
-    rti_guess = WarmStart(policy.cfg.noise, (0,), discrete_dims=policy.cfg.discrete.dims, clip_factor=clip_factor or None,
-                          tail=tail)
-    guess_mode = guess
+    rti_guess = WarmStart(policy.cfg.noise, (0,), discrete_dims=policy.cfg.discrete.dims, clip_factor=spec.clip_factor,
+                          tail=spec.tail)  # type: ignore[arg-type]
+    guess_mode = spec.guess
     guess = rti_guess.guess(prev, 1)
     target, states = _denoise(sampler, policy, start_noise(1), cond_next, full, 3 * seed + 1, record=ks)
     other, _ = _denoise(sampler, policy, start_noise(2), cond_next, full, 3 * seed + 2)
@@ -264,9 +262,9 @@ def tune_k(
             local_error=float(M[k]) * gap, empirical_error=empirical[j],
         ))
     chosen, met = choose_k(ks, criterion_scores(table, criterion, floor), tolerance)
-    method = {"guess": guess_mode, "tail": tail, "clip_factor": clip_factor or None}
-    return TuneResult(list(range(chosen, -1, -1)), float(tolerance), criterion, met, floor, len(first), n_train, table,
-                      method)
+    steps = list(range(chosen, -1, -1))
+    return TuneResult(steps, float(tolerance), criterion, met, floor, len(first), n_train, table,
+                      replace(spec, rti_steps=tuple(steps), execute="one", escalate=None, escalate_steps=None))
 
 
 def format_table(result: TuneResult) -> str:
@@ -295,72 +293,10 @@ def _finite(v: float | int) -> float | int | None:
 
 
 def save_steps(result: TuneResult, path: str | Path) -> None:
-    """Write {"rti_steps", "tolerance", "criterion", "table", ...} as JSON (non-finite numbers as null)."""
-    payload = {
-        "rti_steps": result.rti_steps,
-        "tolerance": result.tolerance,
-        "criterion": result.criterion,
-        "met": result.met,
-        "noise_floor": _finite(result.noise_floor),
-        "n_pairs": result.n_pairs,
-        "num_train_timesteps": result.num_train_timesteps,
-        "sampler": result.sampler,
-        "table": [{k: _finite(v) for k, v in asdict(row).items()} for row in result.table],
-    }
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(payload, indent=2) + "\n")
-
-
-def load_steps(path: str | Path) -> list[int]:
-    """The "rti_steps" list of a file written by `save_steps`, validated as a descending list ending at 0."""
-    from rtidp.paths import read_json
-
-    path = Path(path)
-    data = read_json(path, StepsFileError, "RTI steps file")
-    steps = data.get("rti_steps") if isinstance(data, dict) else None
-    if not isinstance(steps, list) or not all(isinstance(k, int) and not isinstance(k, bool) for k in steps):
-        raise StepsFileError(f"{path}: expected a JSON object with an integer list 'rti_steps', got {steps!r}")
-    n_train = data.get("num_train_timesteps", max(steps, default=0) + 1)  # without it, no upper bound to check
-    try:
-        return parse_steps(steps, int(n_train))
-    except (TypeError, ValueError) as e:
-        raise StepsFileError(f"{path}: {e}") from e
-
-
-METHOD_KEYS = ("guess", "tail", "step_kind", "clip_factor", "escalate", "escalate_steps", "ensemble", "refresh",
-               "num_inference_steps", "first_kind", "execute")
-
-
-def load_method(path: str | Path) -> dict[str, Any]:
-    """The warm-start settings a steps file carries beside its list: {"sampler": {SamplerSpec fields}} and an optional
-    "n_action_steps". A file without "sampler" predates stored methods: tune-k and search-steps then always used the
-    paper's raw guess, so it reads as {"guess": "raw"}."""
-    from rtidp.paths import read_json
-
-    path = Path(path)
-    data = read_json(path, StepsFileError, "RTI steps file")
-    if not isinstance(data, dict):
-        raise StepsFileError(f"{path}: expected a JSON object, got {type(data).__name__}")
-    method = data.get("sampler", {"guess": "raw"})
-    if not isinstance(method, dict) or (unknown := sorted(set(method) - set(METHOD_KEYS))):
-        raise StepsFileError(f"{path}: 'sampler' may hold only {list(METHOD_KEYS)}, got {method!r}")
-    method = {k: v for k, v in dict(method).items() if v is not None}
-    if "escalate_steps" in method:
-        method["escalate_steps"] = tuple(method["escalate_steps"])
-    n = data.get("n_action_steps")
-    if n is not None:
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise StepsFileError(f"{path}: 'n_action_steps' must be a positive integer, got {n!r}")
-        method["n_action_steps"] = n
-    return method
-
-
-def load_spec(path: str | Path) -> tuple["SamplerSpec", int | None]:
-    """The RTI sampler a steps file describes (its list and stored method over SamplerSpec's defaults) and the
-    actions per prediction it stores (None: not stored)."""
+    """Write the chosen warm start and the table as a sampler file (rtidp.sampling.specfile; non-finite as null)."""
     from rtidp.sampling.factory import SamplerSpec
 
-    method = load_method(path)
-    n = method.pop("n_action_steps", None)
-    return SamplerSpec("rti", rti_steps=tuple(load_steps(path)), **method), n
+    spec = result.spec or SamplerSpec("rti", rti_steps=tuple(result.rti_steps), execute="one")
+    save_spec(path, spec, num_train_timesteps=result.num_train_timesteps, tolerance=result.tolerance,
+              criterion=result.criterion, met=result.met, noise_floor=_finite(result.noise_floor), n_pairs=result.n_pairs,
+              table=[{k: _finite(v) for k, v in asdict(row).items()} for row in result.table])

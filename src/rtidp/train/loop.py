@@ -32,7 +32,6 @@ from rtidp.model.checkpoint import (
 )
 from rtidp.model.init_from import init_from_dp
 from rtidp.model.policy import DiffusionPolicy
-from rtidp.train.consistency import CTMObjective
 
 LOG_EVERY = 50
 log = logging.getLogger(__name__)
@@ -95,11 +94,7 @@ class Trainer:
         self.policy.set_normalizers(self.data.obs, self.data.action)
         if tc.init_from:
             init_from_dp(self.policy, load_policy(tc.init_from))
-        self.loss = self.policy.compute_loss
-        if cfg.method == "cp":
-            if not cfg.cp.teacher:
-                raise ValueError("a Consistency Policy run needs its teacher: set cp.teacher to a DP policy file")
-            self.loss = CTMObjective(self.policy, load_policy(cfg.cp.teacher))
+        self.loss = self.policy.kind.objective(self.policy, load_policy)
         self.nets = self.policy.networks()
         self.optimizer = torch.optim.AdamW(
             self.parameters(), lr=tc.lr, betas=tuple(tc.betas), eps=tc.eps, weight_decay=tc.weight_decay

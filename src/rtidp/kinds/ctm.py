@@ -12,12 +12,16 @@ pseudo-Huber metric. Plus the denoising loss at stop CLEAN, weight `dsm_weight`:
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import torch
 from torch.func import functional_call
 
-from rtidp.model.policy import DiffusionPolicy
 from rtidp.sampling.consistency import CLEAN, SIGMA_DATA, Levels, ctm_g, student_grid, student_x0
+
+
+if TYPE_CHECKING:
+    from rtidp.model.policy import DiffusionPolicy
 
 
 def pseudo_huber(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -30,7 +34,7 @@ def pseudo_huber(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 class CTMObjective:
     """Callable (obs, action, generator) -> loss of the student `policy` against the frozen `teacher` (a DP)."""
 
-    def __init__(self, policy: DiffusionPolicy, teacher: DiffusionPolicy) -> None:
+    def __init__(self, policy: "DiffusionPolicy", teacher: "DiffusionPolicy") -> None:
         if policy.method != "cp" or teacher.method != "dp":
             raise ValueError(f"CTM distils a DP teacher into a CP student, got {teacher.method} -> {policy.method}")
         if policy.cfg.vision.encoder or teacher.cfg.vision.encoder:
@@ -43,9 +47,10 @@ class CTMObjective:
                 raise ValueError(f"the student's {name} differs from the teacher's (they must share the data space)")
         self.policy, self.teacher = policy, teacher.eval().requires_grad_(False)
         self.levels = Levels(policy.cfg.noise)
-        self.solver = policy.cfg.cp.solver
-        self.grid = student_grid(self.levels.n_train, policy.cfg.cp.grid_stride)
-        self.dsm_weight = float(policy.cfg.cp.dsm_weight)
+        section = policy.cfg.section
+        self.solver = section.solver
+        self.grid = student_grid(self.levels.n_train, section.grid_stride)
+        self.dsm_weight = float(section.dsm_weight)
 
     def frozen_student(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         """The student network's output F with its weights detached (gradients reach the input only)."""

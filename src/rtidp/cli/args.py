@@ -1,0 +1,202 @@
+"""What the commands share: the help formatter, argument groups (checkpoint, trust-pickle, sampler) and small
+helpers. Building a parser imports nothing heavy; the library is imported inside the helpers that run a command."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from rtidp.checkout import bundled_checkpoint
+from rtidp.kinds import sampler_kinds
+from rtidp.sampling.names import EXECUTE, GUESS_MODES, PRESET_NAMES, STEP_KINDS, TAILS  # noqa: F401 (re-exported)
+
+if TYPE_CHECKING:
+    from rtidp.sampling.factory import SamplerSpec
+
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Every option's default in its help, unless the help already says it or there is none to show."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        d = action.default
+        if (not action.option_strings or d is None or d is False or d == [] or d is argparse.SUPPRESS
+                or "(default" in text):
+            return text
+        shown = ",".join(map(str, d)) if isinstance(d, (list, tuple)) else str(d)
+        return f"{text} (default: {shown.replace('%', '%%')})"
+
+
+def add_command(sub: Any, name: str, help: str, description: str | None = None) -> argparse.ArgumentParser:
+    """A sub-command's parser, with the shared formatter and its help as the description."""
+    return sub.add_parser(name, help=help, description=description or help, formatter_class=HelpFormatter)
+
+
+def write_json(path: str | None, payload: object) -> None:
+    """Write a command's JSON result to its --out (nothing when no path was given; checked writable up front)."""
+    import json
+
+    if not path:
+        return
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(payload, indent=2) + "\n")
+    print(f"wrote {path}")
+
+
+def check_positive(**values: int | None) -> None:
+    """Each named CLI integer is >= 1 (named as its --flag in the error)."""
+    for name, v in values.items():
+        if v is None or v < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+
+
+def check_positive_number(**values: float | None) -> None:
+    """Each named CLI number (None: not given) is finite and > 0 (named as its --flag in the error)."""
+    import math
+
+    for name, v in values.items():
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise ValueError(f"--{name.replace('_', '-')} must be a positive number, got {v}")
+
+
+def parse_int_list(text: str) -> tuple[int, ...]:
+    """argparse's face of rtidp.validate.int_list (the one integer-list parser)."""
+    from rtidp.validate import int_list
+
+    try:
+        return int_list(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def flag(name: str) -> str:
+    """The --flag of an argparse destination (rti_steps -> --rti-steps)."""
+    return "--" + name.replace("_", "-")
+
+
+# ----- checkpoints -----
+def checkpoint_arg(args: argparse.Namespace) -> Path:
+    """--checkpoint if given, else the bundled Push-T policy."""
+    return Path(args.checkpoint) if args.checkpoint else bundled_checkpoint()
+
+
+def missing(ckpt: Path) -> int:
+    """The exit status of a command whose checkpoint is not there, after saying so."""
+    print(f"error: checkpoint not found: {ckpt}", file=sys.stderr)
+    return 2
+
+
+def add_checkpoint_args(p: argparse.ArgumentParser, required: bool = False) -> None:
+    """--checkpoint (any format rtidp loads) and --trust-pickle, alike for every command."""
+    p.add_argument("--checkpoint", required=required, help="rtidp .safetensors, diffusion_policy .ckpt or LeRobot policy "
+                   "folder" + ("" if required else " (default: the bundled Push-T policy, checkpoints/pusht_state.safetensors)"))
+    add_trust_pickle_arg(p)
+
+
+def add_trust_pickle_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--trust-pickle", action="store_true",
+                   help="diffusion_policy .ckpt: also unpickle globals outside rtidp's allowlist (may run the file's code)")
+
+
+# ----- samplers -----
+def add_sampler_args(p: argparse.ArgumentParser, default: str) -> None:
+    """The sampler options: --sampler, --preset, the step list or its file, and each RTI field by its own flag (the
+    destinations are SamplerSpec's field names; `sampler_spec` builds the spec from them). default: what the
+    command runs without --sampler, in words."""
+    kinds = sorted(sampler_kinds())
+    p.add_argument("--sampler", choices=kinds, metavar="KIND",
+                   help=f"a sampler kind, one of {', '.join(kinds)}: ddpm/ddim denoise every prediction from "
+                        "noise; rti warm-starts each from the previous chunk (alone: SamplerSpec.default(), the shifted "
+                        "chunk re-noised over [30,15,7,3,0], the policy's own chunk executed per prediction, RTI-clip "
+                        "for policies with raw discrete (gripper) dims); the others are a baseline policy's own "
+                        f"(default: {default})")
+    p.add_argument("--preset", choices=PRESET_NAMES,
+                   help="rti: the starting point instead of the default preset; the RTI flags below then change only "
+                        "their own field. default: renoise [30,15,7,3,0], the policy's chunk; paper: the paper's RTI, "
+                        "raw guess [2,1,0], one action per prediction; closed: renoise [2,1,0], one action, every 16th "
+                        "prediction a fresh DDIM-10 denoise (not with --rti-steps-file)")
+    p.add_argument("--num-inference-steps", type=int,
+                   help="denoising steps of ddpm/ddim, of RTI's first prediction, or CP's steps (1 or its chain's 3) "
+                        "(default: the starting point's, else the policy's own, else all train steps; CP: 1)")
+    p.add_argument("--rti-steps", type=parse_int_list, metavar="K,...,0",
+                   help="rti: warm-start timesteps, e.g. 2,1,0; changes only the steps, the rest stays the starting "
+                        "point's (default: [30,15,7,3,0] with a re-noised guess, the policy's chunk executed; for the "
+                        "paper's RTI, raw guess and one action, give --preset paper)")
+    p.add_argument("--rti-steps-file", metavar="FILE.json",
+                   help="rti: a sampler file written by `rtidp tune-k` or `rtidp search-steps`; its warm start is the "
+                        "starting point and its stored action count the default of --n-action-steps (not with "
+                        "--rti-steps or --preset)")
+    p.add_argument("--guess", choices=GUESS_MODES,
+                   help="rti: re-noise the shifted chunk to K' (renoise, the default preset's) or take it as the sample "
+                        "at K' (raw, the paper's)")
+    p.add_argument("--step-kind", choices=STEP_KINDS, help="rti: scheduler of the warm steps (default: ddpm)")
+    p.add_argument("--first-kind", choices=STEP_KINDS,
+                   help="rti: sampler of each episode's first prediction, over --num-inference-steps (default: ddpm; "
+                        "closed preset: ddim)")
+    p.add_argument("--clip-factor", type=float,
+                   help="rti: RTI-clip, snap the guess's discrete dims to +-1/factor (default: the policy's, its "
+                        "checkpoint's factor, else 10, for raw discrete dims; no clip otherwise)")
+    p.add_argument("--tail", choices=TAILS,
+                   help="rti: fill the shifted chunk's end by repeating its last action or extrapolating (default: repeat)")
+    p.add_argument("--escalate", type=float,
+                   help="adaptive rti: redo a prediction over --escalate-steps when its first warm step moves the plan "
+                        "by more than this (rms, normalised) (default: off)")
+    p.add_argument("--escalate-steps", type=parse_int_list, metavar="K,...,0",
+                   help="adaptive rti: the longer list, e.g. 10,5,0 (with --escalate)")
+    p.add_argument("--ensemble", type=float,
+                   help="rti: temporal ensembling of the executed action, weights exp(-ENSEMBLE * age in steps) "
+                        "(default: off)")
+    p.add_argument("--refresh", type=int,
+                   help="rti: every REFRESH-th prediction is a full denoise (first kind/steps) (default: off; closed "
+                        "preset: 16)")
+    p.add_argument("--execute", choices=EXECUTE,
+                   help="rti: actions per prediction unless --n-action-steps says: one (closed loop) or chunk (the "
+                        "policy's own) (default: chunk; paper and closed presets: one)")
+
+
+def spec_fields(args: argparse.Namespace) -> dict[str, Any]:
+    """The SamplerSpec fields the command line gives: every argparse destination named as a field, when not None."""
+    import dataclasses
+
+    from rtidp.sampling.factory import SamplerSpec
+
+    names = [f.name for f in dataclasses.fields(SamplerSpec) if f.name != "kind"]
+    return {n: v for n in names if (v := getattr(args, n, None)) is not None}
+
+
+def sampler_spec(args: argparse.Namespace, sampler: str | None = None) -> tuple["SamplerSpec", int | None]:
+    """The sampler the arguments name, and the actions per prediction a --rti-steps-file stores (None: none).
+
+    sampler: the kind (default args.sampler). The one rule of rtidp.sampling.factory: an "rti" spec starts from the
+    default preset, or from --preset's, or from --rti-steps-file's spec; each flag given replaces only its own field.
+    RTI-only options with another sampler are an error, not ignored."""
+    from dataclasses import replace
+
+    from rtidp.sampling.factory import PRESETS, RTI_FIELDS, SamplerSpec
+
+    kind = sampler or args.sampler
+    given = spec_fields(args)
+    steps_file, preset = getattr(args, "rti_steps_file", None), getattr(args, "preset", None)
+    rti_only = [flag(f) for f in RTI_FIELDS if f in given]
+    rti_only += [f for f, v in (("--rti-steps-file", steps_file), ("--preset", preset)) if v is not None]
+    if kind != "rti":
+        if rti_only:
+            raise ValueError(f"{', '.join(rti_only)} only apply to --sampler rti (got --sampler {kind})")
+        return SamplerSpec(kind, **given), None
+    if steps_file is not None and "rti_steps" in given:
+        raise ValueError("give --rti-steps or --rti-steps-file, not both")
+    if steps_file is not None and preset is not None:
+        raise ValueError("give --preset or --rti-steps-file, not both (the file's warm start is the starting point)")
+    if preset is not None and preset not in PRESETS:
+        raise ValueError(f"--preset {preset!r} unknown; expected one of: {', '.join(PRESETS)}")
+    if steps_file is not None:
+        from rtidp.sampling.specfile import load_spec
+
+        base, n_action_steps = load_spec(steps_file)
+        return replace(base, **given), n_action_steps
+    if preset is not None:
+        return replace(PRESETS[preset](), **given), None
+    return SamplerSpec("rti", **given), None
