@@ -13,7 +13,7 @@ out=results/robomimic_$task
 mkdir -p "$out" checkpoints
 data=data/${task}_scripted.hdf5
 if [ ! -f "$data" ]; then
-  rtidp demos "${task}_lowdim" --episodes 200 --out "$data" --workers 2 --json "$out/demos.json"
+  rtidp demos "${task}_lowdim" --episodes 200 --out "$data" --workers 2 --stats "$out/demos.json"
 fi
 for name in "$task" "${task}_scale"; do
   if [ ! -f "checkpoints/$name.safetensors" ]; then

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import os
 import tempfile
+
+# the tests name their backend where it matters; the default `auto` would measure candidates in every test that
+# builds a controller (tests/test_auto_backend.py tests auto itself)
+os.environ.setdefault("RTIDP_BACKEND", "graph")
 from typing import TYPE_CHECKING
 
 import numpy as np

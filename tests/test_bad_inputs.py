@@ -71,7 +71,7 @@ def _tree(path: Path) -> dict[str, str]:
     (["--max-steps", "0"], "max_steps"),
     (["--threads", "0"], "threads"),
     (["--sampler", "rti", "--n-action-steps", "16"], "does not fit in the horizon"),
-    (["--json", "/dev/null/out.json"], "--json /dev/null/out.json: /dev/null is not a directory"),
+    (["--json", "/dev/null/out.json"], "--out /dev/null/out.json: /dev/null is not a directory"),
     (["--video", "/dev/null"], "--video /dev/null exists and is not a directory"),
 ])
 def test_eval_arguments_fail_before_work(capsys, tiny_ckpt, tmp_path, args, message):
@@ -253,8 +253,8 @@ def test_missing_or_corrupt_zarr_chunks_are_errors_not_zeros(tmp_path):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["bench", "--backend", "foo"], "--backend foo unknown"),
-    (["bench", "--batch", "0"], "--batch sizes must be >= 1"),
+    (["bench", "--backends", "foo"], "--backends foo unknown"),
+    (["bench", "--batches", "0"], "--batches sizes must be >= 1"),
     (["bench", "--calls", "0"], "--calls must be >= 1"),
     (["tune-k", "--tolerance", "0"], "--tolerance must be a positive number"),
     (["tune-k", "--pairs", "0"], "--pairs must be >= 1"),

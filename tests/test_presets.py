@@ -77,10 +77,13 @@ def via_steps_file(policy, asked, tmp_path):
 
 
 def via_export(policy, asked, tmp_path):
-    """What the onnxruntime-only runner runs: the spec its policy.json records."""
+    """What the onnxruntime-only runner runs: the spec its policy.json records (written once: an export unrolls every
+    train step; the step-list case checks the same binding, exportable_spec, without writing)."""
     pytest.importorskip("onnxruntime")
-    from rtidp.deploy.export import export_policy
+    from rtidp.deploy.export import export_policy, exportable_spec
 
+    if asked != "nothing":
+        return exportable_spec(policy, _asked(asked))
     meta = export_policy(policy, tmp_path / "exp", _asked(asked))
     stored = json.loads((tmp_path / "exp" / "policy.json").read_text())["spec"]
     assert stored == meta["spec"] and meta["n_action_steps"] == 8

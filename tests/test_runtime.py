@@ -133,7 +133,7 @@ def test_resized_policy_keeps_everything_but_the_widths(tiny, tmp_path):
     assert torch.equal(big.obs_normalizer.scale, tiny.obs_normalizer.scale)
     assert sum(p.numel() for p in big.model.parameters()) > sum(p.numel() for p in tiny.model.parameters())
     out = tmp_path / "b.json"
-    assert main(["bench", "--down-dims", "16,32", "--batch", "1", "--calls", "1", "--warmup", "0", "--json", str(out)]) == 0
+    assert main(["bench", "--down-dims", "16,32", "--batches", "1", "--calls", "1", "--warmup", "0", "--out", str(out)]) == 0
     import json
 
     rows = json.loads(out.read_text())["rows"]

@@ -131,3 +131,18 @@ def test_interrupted_save_leaves_existing_file_intact(tmp_path, monkeypatch):
         save_policy(path, tr.policy)
     assert path.read_bytes() == before
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_policy_files_follow_the_umask(tmp_path):
+    """safetensors creates its files 0600; ours are readable as the user's umask says (0644 under 0022)."""
+    import os
+
+    from conftest import tiny_policy
+    from rtidp.model.checkpoint import save_policy
+
+    old = os.umask(0o022)
+    try:
+        save_policy(tmp_path / "p.safetensors", tiny_policy())
+    finally:
+        os.umask(old)
+    assert (tmp_path / "p.safetensors").stat().st_mode & 0o777 == 0o644

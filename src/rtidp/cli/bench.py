@@ -16,7 +16,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     b = add_command(sub, "bench", "per-prediction latency of each sampler beside the bare network forward")
     add_checkpoint_args(b)
     b.add_argument("--batches", type=parse_int_list, default=(1, 10), metavar="B1,B2,...", help="batch sizes, e.g. 1,10")
-    b.add_argument("--rounds", type=int, default=10, help="alternating rounds of the side-by-side timing")
+    b.add_argument("--rounds", type=int, default=10, help="alternating rounds: every row of the table, and the "
+                   "side-by-side comparison, timed round by round")
     b.add_argument("--backends", type=lambda s: s.split(","), default=[DEFAULT_BACKEND, "eager", PAPER_LOOP],
                    metavar="B1,B2,...",
                    help="comma-separated: graph (traced network + one compiled graph per warm step), jit, jit-opt, "
@@ -37,7 +38,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from rtidp.deploy import CONTROLLER_BACKENDS
+    from rtidp.deploy import CONTROLLER_BACKENDS, DEFAULT_BACKEND
     from rtidp.evaluate.bench import PAPER_LOOP, bench, format_bench, interleaved, resized_policy, startup
     from rtidp.evaluate.observations import observation_sample
     from rtidp.interop import load_policy_any
@@ -70,36 +71,37 @@ def run(args: argparse.Namespace) -> int:
     if args.down_dims:
         policy = resized_policy(policy, args.down_dims)
     n_params = policy.n_parameters()
-    rows = []
-    for backend in args.backends:
-        rows += bench(policy, specs, batches=args.batches, backend=backend, n_calls=args.calls, warmup=args.warmup, obs=obs)
+    rows = bench(policy, specs, batches=args.batches, backend=args.backends, n_calls=args.calls, warmup=args.warmup,
+                 obs=obs, rounds=args.rounds)  # every row of a batch in the same alternating rounds
     for r in rows:
         r.update(down_dims=list(policy.cfg.model.down_dims), parameters=n_params, random_weights=bool(args.down_dims))
     size = f"random weights, down_dims {list(policy.cfg.model.down_dims)}" if args.down_dims else "trained weights"
-    print(f"{ckpt.name} ({size}, {n_params / 1e6:.1f} M parameters), {args.threads} threads, {args.calls} timed calls "
-          f"after {args.warmup} warm-up; "
-          "speed-up relative to the first sampler (DDPM-100) at the same batch and backend")
+    from rtidp.deploy.auto import cpu_model
+
+    print(f"{ckpt.name} ({size}, {n_params / 1e6:.1f} M parameters) on {cpu_model()}, {args.threads} threads; "
+          f"{args.rounds} alternating rounds of ~{args.calls} calls per row after {args.warmup} warm-up; speed-up "
+          "relative to the first sampler (DDPM-100) at the same batch and backend")
     print(format_bench(rows))
     contenders = [(PAPER_LOOP, paper_rti), ("eager", paper_rti), ("jit", paper_rti), ("graph", paper_rti),
-                  ("graph", default_rti)]
+                  (DEFAULT_BACKEND, paper_rti), ("graph", default_rti), (DEFAULT_BACKEND, default_rti)]
+    contenders = list(dict.fromkeys(contenders))  # the default may be one of the named ones
     side = interleaved(policy, contenders, obs, rounds=args.rounds, calls=max(1, args.calls // args.rounds) * 2,
                        warmup=args.warmup)
-    fwd = {r["backend"]: r["forward_ms_median"] for r in rows if r["batch"] == 1}
+    fwd = {(r["backend"], r["sampler"]): r["forward_ms_median"] for r in rows if r["batch"] == 1}
     for r in side:
-        f = fwd.get(r["backend"])
+        f = fwd.get((r["backend"], r["sampler"]))
         r["overhead"] = r["pred_ms_median"] / (r["nfe"] * f) if f else None
     print(f"\nSide by side, batch 1, {args.rounds} alternating rounds (speed-up against the paper's loop; overhead: "
           "prediction / (NFE x forward of the same backend, from the table above)):")
     for r in side:
         over = f", overhead {r['overhead']:.2f}" if r.get("overhead") else ""
-        print(f"  {r['sampler']:<22} {r['backend']:<10} median {r['pred_ms_median']:7.2f} ms  p90 {r['pred_ms_p90']:7.2f} ms  "
+        print(f"  {r['sampler']:<32} {r['backend']:<10} median {r['pred_ms_median']:7.2f} ms  p90 {r['pred_ms_p90']:7.2f} ms  "
               f"{r['speedup_vs_first']:.2f}x{over}")
-    start = startup(policy, default_rti) if "graph" in args.backends else {}
-    if start:
-        print(f"\nStart-up of the default controller (graph backend, batch 1): build {start['cold_build_s']:.2f} s, first call "
-              f"(full denoise) {start['cold_first_call_s']:.2f} s, first warm call {start['cold_first_warm_call_s']:.2f} s with an "
-              f"empty compile cache; {start['warm_build_s']:.2f} / {start['warm_first_call_s']:.2f} / "
-              f"{start['warm_first_warm_call_s']:.2f} s with it filled")
-    write_json(args.out, {"rows": rows, "side_by_side": side, "startup": start, "threads": args.threads,
+    start = startup(policy, default_rti, DEFAULT_BACKEND)
+    print(f"\nStart-up of the default controller ({DEFAULT_BACKEND} backend, batch 1): build {start['cold_build_s']:.2f} s, "
+          f"first call (full denoise) {start['cold_first_call_s']:.2f} s, first warm call {start['cold_first_warm_call_s']:.2f} s "
+          f"with an empty cache; {start['warm_build_s']:.2f} / {start['warm_first_call_s']:.2f} / "
+          f"{start['warm_first_warm_call_s']:.2f} s with it filled")
+    write_json(args.out, {"cpu": cpu_model(), "rows": rows, "side_by_side": side, "startup": start, "threads": args.threads,
                            "down_dims": list(policy.cfg.model.down_dims), "parameters": n_params})
     return 0

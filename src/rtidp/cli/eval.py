@@ -33,8 +33,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     e.add_argument("--video-episodes", type=int, default=2, help="episodes recorded with --video")
     e.add_argument("--threads", type=int, help="torch threads per worker (default: cores / workers)")
     e.add_argument("--backend", default=DEFAULT_BACKEND, choices=CONTROLLER_BACKENDS,
-                   help=f"how the network and warm steps run: graph, the network traced and one compiled graph per warm "
-                        f"step, checked against eager when built; eager, plain PyTorch (default: {DEFAULT_BACKEND})")
+                   help=f"how the network and warm steps run: auto, the fastest of graph / jit-opt / onnx that agrees "
+                        f"with eager, measured once and cached; graph, the network traced and one compiled graph per "
+                        f"warm step (bit-identical to eager); eager, plain PyTorch (default: {DEFAULT_BACKEND}, or "
+                        f"$RTIDP_BACKEND)")
     e.set_defaults(func=run)
     return e
 

@@ -15,11 +15,13 @@ import os
 import time
 import warnings
 from pathlib import Path
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import torch
 
 from rtidp.deploy import CONTROLLER_BACKENDS, DEFAULT_BACKEND
+from rtidp.deploy.auto import AUTO, Choice, choose
+from rtidp.deploy.cache import cache_dir, weights_digest
 from rtidp.deploy.graph import WarmGraph, draw_noise
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.model.runtime import BackendMismatch, frozen_trace
@@ -30,23 +32,6 @@ if TYPE_CHECKING:
     from rtidp.sampling.factory import SamplerSpec
 
 log = logging.getLogger(__name__)
-
-
-CACHE_ENV = "RTIDP_CACHE"
-
-
-def cache_dir() -> Path:
-    """Where compiled graphs are kept: $RTIDP_CACHE, else ~/.cache/rtidp/compiled."""
-    return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "rtidp" / "compiled")
-
-
-def weights_digest(policy: DiffusionPolicy) -> str:
-    """A digest of the policy's weights and buffers (names and bytes)."""
-    h = hashlib.sha256()
-    for name, t in sorted(policy.state_dict().items()):
-        h.update(name.encode())
-        h.update(t.detach().contiguous().cpu().numpy().tobytes())
-    return h.hexdigest()
 
 
 def cache_key(weights: str, policy: DiffusionPolicy, what: dict) -> str:
@@ -170,6 +155,12 @@ def _fell_back(asked: str, used: str, why: str) -> str:
     return note
 
 
+def choose_backend(policy: DiffusionPolicy, spec: "SamplerSpec", batch: int = 1,
+                   **kw: Any) -> tuple[Choice, FastSamplers | None]:
+    """rtidp.deploy.auto.choose over the backends fast_samplers builds."""
+    return choose(policy, spec, batch, builder=fast_samplers, **kw)
+
+
 def fast_samplers(policy: DiffusionPolicy, spec: "SamplerSpec", backend: str = DEFAULT_BACKEND) -> FastSamplers:
     """The network and samplers of `spec` on `backend` (see CONTROLLER_BACKENDS), saying what actually runs: a
     backend that cannot serve this policy or sampler falls back (logged once, with the reason)."""
@@ -178,6 +169,10 @@ def fast_samplers(policy: DiffusionPolicy, spec: "SamplerSpec", backend: str = D
 
     if backend not in CONTROLLER_BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; expected one of: {', '.join(CONTROLLER_BACKENDS)}")
+    if backend == AUTO:
+        choice, fast = choose_backend(policy, spec)
+        fast = fast or fast_samplers(policy, spec, choice.backend)
+        return fast._replace(backend_used=choice.backend, note=choice.note)
     kind = kind_of(policy.cfg)
     first, warm = kind.make_samplers(spec, policy.cfg)
     w = next(policy.model.parameters())

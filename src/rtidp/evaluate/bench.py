@@ -16,7 +16,8 @@ import torch
 
 from rtidp.control.controller import RTIController
 from rtidp.deploy import DEFAULT_BACKEND
-from rtidp.deploy.compiled import fast_samplers
+from rtidp.deploy.auto import AUTO
+from rtidp.deploy.compiled import choose_backend, fast_samplers
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.model.runtime import make_eps, sample_shape
 from rtidp.sampling.base import EpsFn
@@ -61,13 +62,14 @@ def _observations(policy: DiffusionPolicy, obs: torch.Tensor | None, batch: int,
     return obs
 
 
-def _forward_ms(policy: DiffusionPolicy, eps: EpsFn, obs: torch.Tensor, n_calls: int, warmup: int, seed: int) -> list[float]:
+def _forward_runner(policy: DiffusionPolicy, eps: EpsFn, obs: torch.Tensor, seed: int) -> Callable[[], Any]:
+    """One bare network call on a fixed sample, the observations' conditioning and a mid-schedule level."""
     g = torch.Generator().manual_seed(seed)
     x = torch.randn((obs.shape[0], *sample_shape(policy)), generator=g)
     cond = policy.global_cond(obs)
     t = torch.tensor(policy.cfg.noise.num_train_timesteps // 2)
     times = policy.kind.time_inputs(t, x.shape[0], x.shape[1])
-    return _timed(lambda: eps(x, times[0], cond, *times[1:]), n_calls, warmup)
+    return lambda: eps(x, times[0], cond, *times[1:])
 
 
 PAPER_LOOP = "paper-loop"
@@ -98,76 +100,104 @@ def _steady_runner(policy: DiffusionPolicy, spec: SamplerSpec, backend: str, obs
     return (lambda: ctl.select_action(newest)), (lambda: ctl.last_nfe)
 
 
-def _predict_ms(
-    policy: DiffusionPolicy, spec: SamplerSpec, backend: str, obs: torch.Tensor, n_calls: int, warmup: int, seed: int
-) -> tuple[list[float], list[float]]:
-    """Per-call milliseconds and NFE of steady-state predictions (RTI: warm starts only, checked)."""
-    call, last_nfe = _steady_runner(policy, spec, backend, obs, seed)
-    nfe: list[float] = []
-    ms = _timed(call, n_calls, warmup, lambda: nfe.append(last_nfe()))
-    nfe = nfe[warmup:]
+def _warm_checked(spec: SamplerSpec, nfe: list[float]) -> None:
+    """RTI rows time warm starts only: every timed call made exactly len(rti_steps) network evaluations."""
     fixed = spec.refresh is None and spec.escalate is None  # else the NFE of a warm prediction varies by design
-    if spec.kind == "rti" and fixed and any(n != len(spec.rti_steps) for n in nfe):
+    if spec.kind == "rti" and fixed and any(n != len(spec.rti_steps) for n in nfe):  # type: ignore[arg-type]
         raise RuntimeError(f"{spec.label}: a timed call was not a warm start (NFE {sorted(set(nfe))})")
-    return ms, nfe
+
+
+def _alternating(runners: Sequence[tuple[Callable[[], Any], int]], rounds: int, warmup: int,
+                 after: Sequence[Callable[[], None]] | None = None) -> list[list[float]]:
+    """Milliseconds of each runner's calls, `calls` per round (the second item), the runners one after the other in
+    every round: a slower or faster stretch of a shared machine hits them all alike."""
+    after = after or [lambda: None] * len(runners)
+    for (run, _), then in zip(runners, after):
+        _timed(run, 0, warmup, then)
+    times: list[list[float]] = [[] for _ in runners]
+    for _ in range(rounds):
+        for i, ((run, calls), then) in enumerate(zip(runners, after)):
+            times[i] += _timed(run, calls, 0, then)
+    return times
 
 
 def bench(
     policy: DiffusionPolicy,
     specs: Sequence[SamplerSpec],
     batches: Sequence[int] = (1, 10),
-    backend: str = DEFAULT_BACKEND,
+    backend: str | Sequence[str] = DEFAULT_BACKEND,
     n_calls: int = 200,
     warmup: int = 20,
     obs: torch.Tensor | None = None,
     seed: int = 0,
+    rounds: int = 10,
 ) -> list[dict[str, Any]]:
-    """One row per (batch, spec): prediction and forward latency, NFE, overhead and speed-up (see COLUMNS).
+    """One row per (batch, backend, spec): prediction and forward latency, NFE, overhead and speed-up (see COLUMNS),
+    every row of a batch timed in the same `rounds` alternating rounds (about n_calls calls each; a full DDPM
+    denoise a fifth of them), so rows compare within one stretch of the machine's speed.
 
     overhead = pred_ms_median / (nfe * forward_ms_median): 1 means the network is all the cost.
     encode_ms: the observation conditioning alone (normalise, and an image policy's encoder), which every
     prediction pays once (RTI's warm steps reuse it); encoder_share = encode_ms_median / pred_ms_median.
-    speedup_vs_first_spec: the first spec's pred_ms_median over this one's, at the same batch.
+    speedup_vs_first_spec: the first spec's pred_ms_median over this one's, at the same batch and backend.
     obs: real observation histories (N, To, O); None: random ones.
-    backend: a controller backend (rtidp.deploy.CONTROLLER_BACKENDS; its forward column is the network
-    alone, traced for 'graph') or 'paper-loop' (RTI specs only: the paper's eager loop; forward: eager).
+    backend: one or several controller backends (rtidp.deploy.CONTROLLER_BACKENDS; auto: what it picks for each
+    sampler and batch, named in backend_used; the forward column is the network alone, traced for 'graph') or
+    'paper-loop' (RTI specs only: the paper's eager loop; forward: eager).
     """
     if not specs:
         raise ValueError("bench needs at least one sampler spec")
-    if backend == PAPER_LOOP:  # the paper's loop runs its own method only: raw-guess RTI
-        specs = [s for s in specs if s.kind == "rti" and s.guess == "raw"]
-    net = {"graph": "jit", PAPER_LOOP: "eager"}.get(backend, backend)
-    if policy.kind.time_cond == "step":
-        eps = make_eps(policy, net, batch_sizes=tuple(batches))
-    else:  # the network the baseline's controller runs
-        eps = fast_samplers(policy, specs[0], backend).eps
+    backends = [backend] if isinstance(backend, str) else list(backend)
+    networks: dict[str, Any] = {}
+
+    def network(name: str) -> Any:  # the network alone, as the backend runs it (graph: traced)
+        if name not in networks:
+            net = {"graph": "jit", PAPER_LOOP: "eager"}.get(name, name)
+            networks[name] = (make_eps(policy, net, batch_sizes=tuple(batches)) if policy.kind.time_cond == "step"
+                              else fast_samplers(policy, specs[0], name).eps)  # a baseline's own trace
+        return networks[name]
+
+    per_round = max(1, n_calls // max(1, rounds))
     rows: list[dict[str, Any]] = []
     with torch.inference_mode():
         for b in batches:
             o = _observations(policy, obs, b, seed)
-            fwd = _forward_ms(policy, eps, o, n_calls, warmup, seed)
-            enc = _timed(lambda: policy.global_cond(o), n_calls, warmup)
-            first = None
-            for spec in specs:
+            cells = []  # (backend asked, backend used, spec)
+            for name in backends:
+                for spec in specs:
+                    if name == PAPER_LOOP and not (spec.kind == "rti" and spec.guess == "raw"):
+                        continue  # the paper's loop runs its own method only: raw-guess RTI
+                    used = choose_backend(policy, spec, batch=b)[0].backend if name == AUTO else name
+                    cells.append((name, used, spec))
+            forwards = sorted({used for _, used, _ in cells})
+            runners: list[tuple[Callable[[], Any], int]] = [(_forward_runner(policy, network(u), o, seed), per_round)
+                                                            for u in forwards]
+            runners.append(((lambda: policy.global_cond(o)), per_round))
+            nfes: list[list[float]] = [[] for _ in cells]
+            after: list[Callable[[], None]] = [lambda: None] * len(runners)
+            for i, (_, used, spec) in enumerate(cells):
+                call, last_nfe = _steady_runner(policy, spec, used, o, seed)
                 slow = spec.kind != "rti" and (spec.num_inference_steps or policy.cfg.noise.num_train_timesteps) >= 50
-                calls = max(20, n_calls // 5) if slow else n_calls  # a full DDPM call is ~30 warm ones
-                ms, nfe = _predict_ms(policy, spec, backend, o, calls, min(warmup, calls), seed)
+                runners.append((call, max(1, per_round // 5) if slow else per_round))  # a DDPM call is ~30 warm ones
+                after.append(lambda i=i, f=last_nfe: nfes[i].append(f()))  # type: ignore[misc]
+            times = _alternating(runners, rounds, warmup, after)
+            fwd = dict(zip(forwards, times))
+            enc = times[len(forwards)]
+            firsts: dict[str, dict[str, Any]] = {}
+            for i, (name, used, spec) in enumerate(cells):
+                ms, nfe = times[len(forwards) + 1 + i], nfes[i][warmup:]
+                _warm_checked(spec, nfe)
                 row = {
-                    "sampler": spec.label,
-                    "batch": b,
-                    "backend": backend,
-                    "nfe": float(np.mean(nfe)),
-                    "pred_ms_median": float(np.median(ms)),
-                    "pred_ms_p90": float(np.percentile(ms, 90)),
-                    "forward_ms_median": float(np.median(fwd)),
-                    "forward_ms_p90": float(np.percentile(fwd, 90)),
-                    "encode_ms_median": float(np.median(enc)),
-                    "encode_ms_p90": float(np.percentile(enc, 90)),
+                    "sampler": spec.label, "batch": b, "backend": name, "backend_used": used,
+                    "nfe": float(np.mean(nfe)), "calls": len(ms),
+                    "pred_ms_median": float(np.median(ms)), "pred_ms_p90": float(np.percentile(ms, 90)),
+                    "forward_ms_median": float(np.median(fwd[used])), "forward_ms_p90": float(np.percentile(fwd[used], 90)),
+                    "encode_ms_median": float(np.median(enc)), "encode_ms_p90": float(np.percentile(enc, 90)),
                     "encoder": policy.cfg.vision.encoder,
                 }
                 row["encoder_share"] = row["encode_ms_median"] / row["pred_ms_median"]
                 row["overhead"] = row["pred_ms_median"] / (row["nfe"] * row["forward_ms_median"])
-                first = first if first is not None else row
+                first = firsts.setdefault(name, row)
                 row["speedup_vs_first_spec"] = first["pred_ms_median"] / row["pred_ms_median"]
                 rows.append(row)
     return rows
@@ -181,14 +211,9 @@ def interleaved(policy: DiffusionPolicy, contenders: Sequence[tuple[str, Sampler
     One row per contender: median / p90 ms over all rounds and the speed-up against the first contender.
     """
     o = _observations(policy, obs, 1, seed)
-    runners = [_steady_runner(policy, spec, backend, o, seed)[0] for backend, spec in contenders]
-    times: list[list[float]] = [[] for _ in contenders]
+    runners = [(_steady_runner(policy, spec, backend, o, seed)[0], calls) for backend, spec in contenders]
     with torch.inference_mode():
-        for run in runners:
-            _timed(run, 0, warmup)
-        for _ in range(rounds):
-            for i, run in enumerate(runners):
-                times[i] += _timed(run, calls, 0)
+        times = _alternating(runners, rounds, warmup)
     rows = []
     for (backend, spec), ms in zip(contenders, times):
         rows.append({"sampler": spec.label, "backend": backend, "batch": 1, "calls": len(ms), "nfe": len(spec.rti_steps),
@@ -205,7 +230,7 @@ def startup(policy: DiffusionPolicy, spec: SamplerSpec, backend: str = DEFAULT_B
     import os
     import tempfile
 
-    from rtidp.deploy.compiled import CACHE_ENV
+    from rtidp.deploy.cache import CACHE_ENV
 
     out: dict[str, float] = {}
     old = os.environ.get(CACHE_ENV)

@@ -276,24 +276,27 @@ def format_markdown(results: list[dict[str, Any]], header: str = "") -> str:
 
 
 def plot(results: list[dict[str, Any]], path: Path) -> None:
-    """Score against prediction latency (log scale), one labelled point per sampler."""
+    """Score against prediction latency (log scale): one numbered point per sampler, the names in a legend beside
+    the axes (points close in latency would overlap as text labels)."""
     import matplotlib
     import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for r in results:
+    fig, ax = plt.subplots(figsize=(10, 4.8))
+    for i, r in enumerate(results, 1):
         x, y = r["latency"]["pred_ms_median"], r["score"]["score_mean"]
-        ax.errorbar(x, y, yerr=r["score"]["score_std"] / max(1, r["score"]["n_episodes"]) ** 0.5, fmt="o", capsize=3)
-        ax.annotate(r["name"], (x, y), textcoords="offset points", xytext=(5, 4), fontsize=8)
+        ax.errorbar(x, y, yerr=r["score"]["score_std"] / max(1, r["score"]["n_episodes"]) ** 0.5, fmt="o", capsize=3,
+                    label=f"{i}  {r['name']}")
+        ax.annotate(str(i), (x, y), textcoords="offset points", xytext=(4, 3), fontsize=8)
     ax.set_xscale("log")
     ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
     ax.set_xlabel("prediction time, median ms (batch 1)")
     ax.set_ylabel("mean score (± s.e.m.)")
     ax.grid(alpha=0.3, which="both")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -61,6 +61,7 @@ class EvalSummary:
     nfe_histogram: dict[str, int] = field(default_factory=dict)  # every env prediction (first ones too) by its NFE
     backend: str | None = None  # the backend asked for
     backend_used: str | None = None  # what ran (differs where the asked one fell back; rtidp.deploy.compiled)
+    backend_note: str | None = None  # auto: the timings that chose backend_used (rtidp.deploy.auto.Choice.note)
 
     @property
     def mean_steps(self) -> float:

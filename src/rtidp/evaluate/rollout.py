@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from rtidp.control.controller import RTIController
 from rtidp.deploy import CONTROLLER_BACKENDS, DEFAULT_BACKEND
+from rtidp.deploy.auto import AUTO
 from rtidp.envs.registry import default_max_steps, make_env
 from rtidp.evaluate.metrics import summarise
 from rtidp.evaluate.results import EpisodeGroup, EpisodeResult, EvalSummary
@@ -196,6 +197,17 @@ def evaluate(cfg: EvalConfig, progress: bool = True, on_done: Callable[[int], No
     policy = load_policy_any(cfg.checkpoint, cfg.trust_pickle)  # validate before spawning workers
     cfg = dataclasses.replace(cfg, sampler=cfg.sampler.for_policy(policy.cfg))  # what the workers run, recorded as run
     RTIController.from_policy(policy, cfg.sampler, cfg.n_action_steps, backend="eager")  # sampler, action slice valid
+    asked, choice_note = cfg.backend, None
+    if cfg.backend == AUTO:  # measured once here, at the workers' batch and threads, not once per worker
+        from rtidp.deploy.compiled import choose_backend
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(cfg.threads())
+        try:
+            choice = choose_backend(policy, cfg.sampler, batch=cfg.batch)[0]
+        finally:
+            torch.set_num_threads(threads)
+        cfg, choice_note = dataclasses.replace(cfg, backend=choice.backend), choice.note
     from rtidp.envs.registry import available_tasks
 
     if policy.cfg.task not in available_tasks():
@@ -232,6 +244,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True, on_done: Callable[[int], No
                     on_done(len(r.episodes))
     bar.close()
     summary = summarise(cfg, results, discrete_strategy(policy, cfg.sampler))
+    summary.backend, summary.backend_note = asked, choice_note
     summary.eval_wall_time_s = round(time.perf_counter() - t0, 1)
     return summary
 

@@ -19,6 +19,9 @@ def policy_format(path: str | Path) -> str:
         raise CheckpointError(f"{p}: a folder without config.json is not a LeRobot policy folder")
     if p.suffix in PICKLE_SUFFIXES:
         return "diffusion_policy"
+    if p.suffix != ".safetensors":
+        raise CheckpointError(f"{p}: not a policy rtidp reads (an rtidp .safetensors file, a diffusion_policy "
+                              f"{'/'.join(PICKLE_SUFFIXES)} checkpoint or a LeRobot policy folder)")
     return "rtidp"
 
 

@@ -27,6 +27,12 @@ class CheckpointError(ValueError):
     """A checkpoint file is missing, corrupt, or does not match the configuration it declares."""
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_save(tensors: dict[str, torch.Tensor], meta: dict[str, Any], path: str | Path) -> None:
     """Write to a temporary file beside `path`, fsync, then rename: an existing file is never half-written."""
     path = Path(path)
@@ -35,6 +41,7 @@ def atomic_save(tensors: dict[str, torch.Tensor], meta: dict[str, Any], path: st
     contiguous = {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
     try:
         save_file(contiguous, str(tmp), metadata={"rtidp": json.dumps(meta)})
+        os.chmod(tmp, 0o666 & ~_umask())  # safetensors creates 0600; a file we write follows the user's umask
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)

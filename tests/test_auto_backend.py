@@ -1,0 +1,96 @@
+"""The `auto` backend: it keeps only candidates that build and agree with eager, picks the fastest, caches the
+choice (a second start measures nothing), yields to a named backend, and changes no score."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import subprocess
+import sys
+import time
+
+import pytest
+
+from conftest import tiny_policy
+from rtidp.deploy import auto
+from rtidp.deploy.compiled import choose_backend, fast_samplers
+from rtidp.sampling.factory import SamplerSpec
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("RTIDP_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+class Builder:
+    """Real backends plus fakes: 'wrong' is fast but computes something else, 'broken' fails to build, 'slow' is
+    right but sleeps."""
+
+    def __init__(self):
+        self.built: list[str] = []
+
+    def __call__(self, policy, spec, name):
+        self.built.append(name)
+        if name == "broken":
+            raise RuntimeError("no such compiler here")
+        if name in ("wrong", "slow"):
+            real = fast_samplers(policy, spec, "eager")
+            if name == "wrong":
+                return real._replace(eps=lambda x, t, c, *a: 1.01 * real.eps(x, t, c, *a), backend_used=name)
+
+            def slow(x, t, c, *a):
+                time.sleep(0.01)
+                return real.eps(x, t, c, *a)
+
+            return real._replace(eps=slow, backend_used=name)
+        return fast_samplers(policy, spec, name)
+
+
+def test_auto_refuses_wrong_skips_broken_and_picks_the_fastest(cache, caplog):
+    policy = tiny_policy()
+    b = Builder()
+    with caplog.at_level(logging.INFO, logger="rtidp"):
+        choice, fast = auto.choose(policy, SamplerSpec.paper(), 1, b, candidates=("wrong", "broken", "slow", "jit"))
+    assert choice.backend == "jit" and fast is not None and fast.backend_used == "jit"
+    assert set(choice.timings_ms) == {"slow", "jit"} and choice.timings_ms["slow"] > choice.timings_ms["jit"]
+    assert "differs from eager" in choice.skipped["wrong"] and "no such compiler" in choice.skipped["broken"]
+    assert "auto chose jit" in choice.note and "wrong" in caplog.text
+    # a second start reads the cache and builds nothing
+    again = Builder()
+    cached, none = auto.choose(policy, SamplerSpec.paper(), 1, again, candidates=("wrong", "broken", "slow", "jit"))
+    assert again.built == [] and none is None and cached.backend == "jit" and cached.from_cache
+    # another batch size or sampler is another decision
+    auto.choose(policy, SamplerSpec.paper(), 2, again, candidates=("jit",))
+    assert again.built == ["eager", "jit"]
+
+
+def test_auto_in_a_controller_and_named_backends_win(cache, monkeypatch):
+    from rtidp import RTIController
+
+    policy = tiny_policy()
+    ctl = RTIController.from_policy(policy, SamplerSpec.paper(), backend="auto")
+    assert ctl.backend_used in auto.CANDIDATES and ctl.backend_note.startswith(f"auto chose {ctl.backend_used}")
+    assert RTIController.from_policy(policy, SamplerSpec.paper(), backend="eager").backend_used == "eager"
+    code = "from rtidp.deploy import DEFAULT_BACKEND; print(DEFAULT_BACKEND)"
+    for env, want in (("jit", "jit"), ("", "auto")):
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             env={**__import__("os").environ, "RTIDP_BACKEND": env})
+        assert out.stdout.strip() == want
+
+
+def test_scores_with_auto_equal_those_of_the_backend_it_chose(cache, tmp_path):
+    from rtidp.evaluate.rollout import EvalConfig, evaluate
+    from rtidp.model.checkpoint import save_policy
+
+    ckpt = tmp_path / "p.safetensors"
+    save_policy(ckpt, tiny_policy())
+    cfg = EvalConfig(checkpoint=str(ckpt), sampler=SamplerSpec.paper(), n_episodes=2, max_steps=6, workers=1, batch=2,
+                     backend="auto")
+    a = evaluate(cfg, progress=False)
+    assert a.backend == "auto" and a.backend_used in auto.CANDIDATES and "auto chose" in a.backend_note
+    b = evaluate(dataclasses.replace(cfg, backend=a.backend_used), progress=False)
+    assert [e["score"] for e in a.episodes] == [e["score"] for e in b.episodes]
+    assert choose_backend(tiny_policy(), SamplerSpec.paper(), 2)[0].from_cache  # evaluate measured at its batch
