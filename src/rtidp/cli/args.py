@@ -136,9 +136,7 @@ def add_sampler_args(p: argparse.ArgumentParser, default: str) -> None:
     p.add_argument("--first-kind", choices=STEP_KINDS,
                    help="rti: sampler of each episode's first prediction, over --num-inference-steps (default: ddpm; "
                         "closed preset: ddim)")
-    p.add_argument("--clip-factor", type=float,
-                   help="rti: RTI-clip, snap the guess's discrete dims to +-1/factor (default: the policy's, its "
-                        "checkpoint's factor, else 10, for raw discrete dims; no clip otherwise)")
+    add_clip_arg(p, "rti: ")
     p.add_argument("--tail", choices=TAILS,
                    help="rti: fill the shifted chunk's end by repeating its last action or extrapolating (default: repeat)")
     p.add_argument("--escalate", type=float,
@@ -155,6 +153,13 @@ def add_sampler_args(p: argparse.ArgumentParser, default: str) -> None:
     p.add_argument("--execute", choices=EXECUTE,
                    help="rti: actions per prediction unless --n-action-steps says: one (closed loop) or chunk (the "
                         "policy's own) (default: chunk; paper and closed presets: one)")
+
+
+def add_clip_arg(p: argparse.ArgumentParser, prefix: str = "") -> None:
+    """--clip-factor, alike for eval, export, tune-k and search-steps."""
+    p.add_argument("--clip-factor", type=float,
+                   help=f"{prefix}RTI-clip, snap the guess's discrete dims to +-1/factor (default: the policy's, its "
+                        "checkpoint's factor, else 10, for raw discrete dims; no clip otherwise)")
 
 
 def spec_fields(args: argparse.Namespace) -> dict[str, Any]:

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from rtidp.cli.args import add_checkpoint_args, add_command
+from rtidp.cli.args import add_checkpoint_args, add_clip_arg, add_command
 
 
 def parse_candidate_lists(text: str) -> tuple[tuple[int, ...], ...]:
@@ -28,9 +28,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     ss.add_argument("--tolerance", type=float, default=0.05, help="a list meets the target at success >= DP's - tolerance")
     ss.add_argument("--episodes", type=int, default=50, help="episodes per evaluation")
     ss.add_argument("--seed-start", type=int, default=200000, help="tuning seeds (keep them apart from the results' 100000..)")
-    ss.add_argument("--clip-factor", type=float,
-                    help="RTI-clip factor (default: the policy's, its checkpoint's factor, else 10, for raw discrete "
-                         "dims; no clip otherwise)")
+    add_clip_arg(ss)
     ss.add_argument("--n-action-steps", type=int,
                     help="actions executed per RTI prediction (default: the warm start's, SamplerSpec.default() "
                          "executing the policy's own chunk, e.g. 8)")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from rtidp.cli.args import (GUESS_MODES, TAILS, add_checkpoint_args, add_command, check_positive,
+from rtidp.cli.args import (GUESS_MODES, TAILS, add_checkpoint_args, add_clip_arg, add_command, check_positive,
                             check_positive_number, checkpoint_arg, missing)
 from rtidp.sampling.names import TUNE_CRITERIA
 
@@ -22,9 +22,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     k.add_argument("--seed", type=int, default=0, help="seed of the pair draw and the noise")
     k.add_argument("--threads", type=int, default=2, help="torch threads")
     k.add_argument("--dataset", help="override the dataset path (default: the checkpoint config's)")
-    k.add_argument("--clip-factor", type=float,
-                   help="snap the guess's discrete dims to +-1/factor, as RTI-clip does (default: the policy's, its "
-                        "checkpoint's factor, else 10, for raw discrete dims; no clip otherwise)")
+    add_clip_arg(k)
     k.add_argument("--guess", choices=GUESS_MODES,
                    help="the warm start to choose K' for (default: the default preset's, renoise, as `rtidp eval "
                         "--sampler rti`); stored in --out")

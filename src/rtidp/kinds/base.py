@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any, Callable, ClassVar
 
-from rtidp.config import register_section
+from rtidp.config import register_section, require
 
 if TYPE_CHECKING:
     import torch
@@ -73,6 +73,12 @@ class PolicyKind:
     def dp_weight(self, key: str, value: torch.Tensor, student: "DiffusionPolicy") -> tuple[str, torch.Tensor]:
         """A DP network's state-dict entry mapped onto a network of this kind (rtidp.model.init_from)."""
         return key, value
+
+
+def require_global_cond(cfg: "PolicyConfig", kind: str) -> None:
+    """A kind whose network takes the observations as global conditioning only (DP's obs inpainting is DP's)."""
+    require(cfg.model.obs_as_global_cond, "model.obs_as_global_cond",
+            f"must be true for {kind} policies (obs inpainting is DP's only)", cfg.model.obs_as_global_cond)
 
 
 KINDS: dict[str, PolicyKind] = {}

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable
 
 from rtidp.config import int_at_least, require
-from rtidp.kinds.base import Objective, PolicyKind, register_kind
+from rtidp.kinds.base import Objective, PolicyKind, register_kind, require_global_cond
 from rtidp.validate import is_int, is_number
 
 if TYPE_CHECKING:
@@ -42,8 +42,7 @@ class ConsistencyConfig:
         top = cfg.noise.num_train_timesteps - 1
         require(self.chain[0] == top and all(a > b for a, b in zip(self.chain, self.chain[1:])),
                 "cp.chain", f"must start at the top level {top} (pure noise) and decrease", self.chain)
-        require(cfg.model.obs_as_global_cond, "model.obs_as_global_cond",
-                "must be true for CP policies (obs inpainting is DP's only)", cfg.model.obs_as_global_cond)
+        require_global_cond(cfg, "CP")
 
 
 @register_kind

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from rtidp.config import require
-from rtidp.kinds.base import PolicyKind, register_kind
+from rtidp.kinds.base import PolicyKind, register_kind, require_global_cond
 from rtidp.validate import is_number
 
 if TYPE_CHECKING:
@@ -38,8 +38,7 @@ class StreamingConfig:
         chunks = (cfg.data.horizon - (cfg.data.n_obs_steps - 1)) // cfg.data.n_action_steps
         require(chunks >= 2, "data.horizon", "must hold at least two chunks of n_action_steps after the To - 1 "
                 "observed steps for SDP (Push-T: 20 with To 2, Ta 8)", cfg.data.horizon)
-        require(cfg.model.obs_as_global_cond, "model.obs_as_global_cond",
-                "must be true for SDP policies (obs inpainting is DP's only)", cfg.model.obs_as_global_cond)
+        require_global_cond(cfg, "SDP")
 
 
 @register_kind
