@@ -101,7 +101,8 @@ def run(args: argparse.Namespace) -> int:
         check_writable_file(args.out, "--out")
     if args.video:
         check_writable_dir(args.video, "--video")
-    print(f"sampler: {spec.label}", flush=True)
+    hint = "  (no --sampler: the policy's own full denoise; --sampler rti runs RTI)" if args.sampler is None else ""
+    print(f"sampler: {spec.label}, {args.episodes} episodes{hint}", flush=True)
     summary = evaluate(cfg)
     print(format_summary(summary))
     write_json(args.out, summary.to_json())
