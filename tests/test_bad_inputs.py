@@ -140,7 +140,7 @@ def test_train_configs_are_checked_when_loaded(capsys, tmp_path, edit, message):
     assert not (tmp_path / "run").exists()
 
 
-def test_train_refuses_to_overwrite_a_run(capsys, tmp_path):
+def test_train_refuses_to_overwrite_a_run(capsys, tmp_path, pusht_zarr):  # the dataset is checked first
     run = tmp_path / "run"
     tr = Trainer(tiny_config(max_steps=10, checkpoint_every=5), run, data=synthetic_dataset(n_episodes=2))
     tr.run(progress=False)

@@ -54,13 +54,14 @@ def run(args: argparse.Namespace) -> int:
     from rtidp.data.dataset import build_dataset
     from rtidp.interop import load_policy_any
     from rtidp.sampling.factory import SamplerSpec
-    from rtidp.theory.tune import format_table, save_steps, tune_k
+    from rtidp.theory.tune import check_tunable, format_table, save_steps, tune_k
 
     torch.set_num_threads(args.threads)
     policy = load_policy_any(ckpt, args.trust_pickle)
     if args.dataset:
         policy.cfg.data.path = args.dataset
     spec = SamplerSpec("rti", guess=args.guess, tail=args.tail, clip_factor=args.clip_factor)  # bound by tune_k
+    check_tunable(policy, spec)  # a policy it cannot tune is refused before the dataset is read
     result = tune_k(policy, build_dataset(policy.cfg), args.tolerance, candidates=range(0, args.max_k + 1),
                     n_pairs=args.pairs, seed=args.seed, criterion=args.criterion, split=args.split, spec=spec)
     print(format_table(result))

@@ -195,12 +195,7 @@ def tune_k(
     """
     from dataclasses import replace
 
-    from rtidp.sampling.factory import SamplerSpec
-
-    spec = (SamplerSpec.default() if spec is None else spec).for_policy(policy.cfg)
-    policy.kind.check_spec(spec)
-    if policy.inpaint:
-        raise NotImplementedError("tune-k does not support obs-inpainting policies (their sample holds observations too)")
+    spec = check_tunable(policy, spec)
     if criterion not in CRITERIA:
         raise ValueError(f"unknown criterion {criterion!r}; expected one of {CRITERIA}")
     if split not in ("val", "train"):
@@ -265,6 +260,18 @@ def tune_k(
     steps = list(range(chosen, -1, -1))
     return TuneResult(steps, float(tolerance), criterion, met, floor, len(first), n_train, table,
                       replace(spec, rti_steps=tuple(steps), execute="one", escalate=None, escalate_steps=None))
+
+
+def check_tunable(policy: DiffusionPolicy, spec: "SamplerSpec | None" = None) -> "SamplerSpec":
+    """The warm start tune_k would tune (`spec`, None: SamplerSpec.default(), bound to the policy), or the error that
+    it cannot, raised before any data is read."""
+    from rtidp.sampling.factory import SamplerSpec
+
+    spec = (SamplerSpec.default() if spec is None else spec).for_policy(policy.cfg)
+    policy.kind.check_spec(spec)
+    if policy.inpaint:
+        raise NotImplementedError("tune-k does not support obs-inpainting policies (their sample holds observations too)")
+    return spec
 
 
 def format_table(result: TuneResult) -> str:
