@@ -101,7 +101,8 @@ def run(args: argparse.Namespace) -> int:
         check_writable_file(args.out, "--out")
     if args.video:
         check_writable_dir(args.video, "--video")
-    hint = "  (no --sampler: the policy's own full denoise; --sampler rti runs RTI)" if args.sampler is None else ""
+    serves_rti = "rti" in kind_of(policy_cfg).samplers
+    hint = "  (no --sampler: the policy's own full denoise; --sampler rti runs RTI)" if args.sampler is None and serves_rti else ""
     print(f"sampler: {spec.label}, {args.episodes} episodes{hint}", flush=True)
     summary = evaluate(cfg)
     print(format_summary(summary))
