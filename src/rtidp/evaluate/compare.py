@@ -7,12 +7,14 @@ rtidp.evaluate.bench at batch 1 on real dataset observations, so both are the pu
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
 from tqdm import tqdm
+from tqdm.contrib.logging import logging_redirect_tqdm
 
 from rtidp.deploy import DEFAULT_BACKEND
 from rtidp.evaluate.metrics import nfe_histogram_text
@@ -220,25 +222,26 @@ def compare(
     batch = group_per_worker(n_episodes, workers)
     results = []
     bar = tqdm(total=len(rows) * (n_episodes + 1), desc="compare", unit="ep", dynamic_ncols=True, disable=not progress)
-    for row in rows:
-        bar.set_postfix_str(row.name)
-        cfg = EvalConfig(checkpoint=row.checkpoint or checkpoint, sampler=row.spec, n_episodes=n_episodes,
-                         seed_start=seed_start, n_action_steps=row.n_action_steps, workers=workers, batch=batch,
-                         max_steps=max_steps, trust_pickle=trust_pickle, backend=backend)
-        summary = evaluate(cfg, progress=False, on_done=bar.update)  # the bar moves as episode groups finish
-        results.append({"name": row.name, "checkpoint": cfg.checkpoint, "score": summary.to_json()})
-    torch.set_num_threads(threads)
-    loaded: dict[str, tuple[Any, torch.Tensor]] = {}
-    for res, row in zip(results, rows):
-        bar.set_postfix_str(f"latency {row.name}")
-        ckpt = res["checkpoint"]
-        if ckpt not in loaded:
-            policy = load_policy_any(ckpt, trust_pickle)
-            loaded[ckpt] = (policy, observation_sample(policy, dataset=dataset))
-        policy, obs = loaded[ckpt]
-        calls = latency_calls if row.spec.kind == "rti" or (row.spec.num_inference_steps or 100) < 50 else max(20, latency_calls // 5)
-        res["latency"] = bench(policy, [row.spec], batches=(1,), backend=backend, n_calls=calls, warmup=5, obs=obs)[0]
-        bar.update(1)
+    with logging_redirect_tqdm(loggers=[logging.getLogger("rtidp")]):  # notes (auto's choices) above the bar
+        for row in rows:
+            bar.set_postfix_str(row.name)
+            cfg = EvalConfig(checkpoint=row.checkpoint or checkpoint, sampler=row.spec, n_episodes=n_episodes,
+                             seed_start=seed_start, n_action_steps=row.n_action_steps, workers=workers, batch=batch,
+                             max_steps=max_steps, trust_pickle=trust_pickle, backend=backend)
+            summary = evaluate(cfg, progress=False, on_done=bar.update)  # the bar moves as episode groups finish
+            results.append({"name": row.name, "checkpoint": cfg.checkpoint, "score": summary.to_json()})
+        torch.set_num_threads(threads)
+        loaded: dict[str, tuple[Any, torch.Tensor]] = {}
+        for res, row in zip(results, rows):
+            bar.set_postfix_str(f"latency {row.name}")
+            ckpt = res["checkpoint"]
+            if ckpt not in loaded:
+                policy = load_policy_any(ckpt, trust_pickle)
+                loaded[ckpt] = (policy, observation_sample(policy, dataset=dataset))
+            policy, obs = loaded[ckpt]
+            calls = latency_calls if row.spec.kind == "rti" or (row.spec.num_inference_steps or 100) < 50 else max(20, latency_calls // 5)
+            res["latency"] = bench(policy, [row.spec], batches=(1,), backend=backend, n_calls=calls, warmup=5, obs=obs)[0]
+            bar.update(1)
     bar.close()
     dp = next((r["latency"]["pred_ms_median"] for r, row in zip(results, rows) if row.reference), None)
     for res in results:  # no speed-up column without a reference row to measure it against
