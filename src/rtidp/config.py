@@ -293,9 +293,8 @@ class PolicyConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """The file form: the kind's section under the kind's own name, no other kind's."""
-        d = {f.name: dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v
-             for f in dataclasses.fields(self) if (v := getattr(self, f.name)) is not None or f.name != "section"}
-        section = d.pop("section", None)
+        d = dataclasses.asdict(self)
+        section = d.pop("section")
         if section is not None:
             d[self.method] = section
         return d

@@ -44,13 +44,9 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 def policy_config(ckpt: Path, trust_pickle: bool) -> "PolicyConfig":
     """The checkpoint's config without building its network where the format allows (an rtidp .safetensors)."""
     if ckpt.suffix == ".safetensors":
-        from rtidp.config import PolicyConfig
-        from rtidp.model.checkpoint import CheckpointError, read_file
+        from rtidp.model.checkpoint import read_config
 
-        config = read_file(ckpt)[1].get("config")
-        if not isinstance(config, dict):
-            raise CheckpointError(f"{ckpt}: metadata holds no policy config")
-        return PolicyConfig.from_dict(config)
+        return read_config(ckpt)
     from rtidp.interop import load_policy_any
 
     return load_policy_any(ckpt, trust_pickle).cfg

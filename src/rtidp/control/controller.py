@@ -86,10 +86,10 @@ class RTIController:
             spec = replace(spec, first_kind="ddim", num_inference_steps=schedule.num_inference_steps)
         self.spec = spec
         if n_action_steps is None:
-            if spec.default_n_action_steps(0) == 0 and policy_n_action_steps is None:
+            n_action_steps = spec.default_n_action_steps(policy_n_action_steps or 0)
+            if not n_action_steps:  # the spec executes the policy's own chunk, and none was given
                 raise ValueError(f"{spec.label} executes the policy's own chunk: give n_action_steps or "
                                  "policy_n_action_steps")
-            n_action_steps = spec.default_n_action_steps(policy_n_action_steps or 0)
         if samplers is None:
             samplers = make_first(spec, schedule), make_warm(spec, schedule, tuple(discrete_dims))
         self.eps = eps
@@ -143,8 +143,8 @@ class RTIController:
         spec None: the policy kind's default (DP: SamplerSpec.default(), RTI-clip for raw discrete dims; SDP: its
         buffer; CP: 1 step); a given spec is bound to the policy (SamplerSpec.for_policy). n_action_steps None:
         spec.default_n_action_steps of the policy's own. backend: how the network and the warm step run
-        (rtidp.deploy.CONTROLLER_BACKENDS; None: DEFAULT_BACKEND, the compiled graph, checked against eager when
-        built; "eager" for plain PyTorch). eps: a stand-in for the policy's network (then the sampling loop runs in
+        (rtidp.deploy.CONTROLLER_BACKENDS; None: DEFAULT_BACKEND, `auto` unless $RTIDP_BACKEND names another: the
+        fastest backend that agrees with eager, rtidp.deploy.auto; "eager" for plain PyTorch). eps: a stand-in for the policy's network (then the sampling loop runs in
         Python; backend must be None or "eager"). seed: a generator seeded with it (instead of `generator`), so a
         run repeats; threads: torch's intra-op threads (torch.set_num_threads, process-wide).
         """

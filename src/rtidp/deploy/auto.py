@@ -125,18 +125,17 @@ def choose(policy: "DiffusionPolicy", spec: "SamplerSpec", batch: int, builder: 
            candidates: tuple[str, ...] = CANDIDATES, use_cache: bool = True) -> tuple[Choice, "FastSamplers | None"]:
     """The fastest agreeing candidate for `spec` at `batch`, each built by `builder(policy, spec, backend)` (and,
     when it was measured now, its built samplers; from the cache: None, the caller builds the named backend)."""
-    build = builder
     key, path = choice_key(policy, spec, batch), choices_file()
     if use_cache and isinstance(hit := _read(path).get(key), dict) and hit.get("backend") in (*candidates, "eager"):
         return Choice(hit["backend"], hit.get("timings_ms", {}), hit.get("skipped", {}), from_cache=True), None
-    reference = _prediction(build(policy, spec, "eager"), policy, spec, batch)
+    reference = _prediction(builder(policy, spec, "eager"), policy, spec, batch)
     with torch.inference_mode():
         want = reference()
     built: dict[str, tuple[FastSamplers, Callable[[], torch.Tensor]]] = {}
     skipped: dict[str, str] = {}
     for name in candidates:
         try:
-            fast = build(policy, spec, name)
+            fast = builder(policy, spec, name)
         except Exception as e:  # noqa: BLE001 - any failure to build leaves the candidate out, with its reason
             skipped[name] = f"did not build ({type(e).__name__}: {e})"
             continue

@@ -50,15 +50,16 @@ def atomic_save(tensors: dict[str, torch.Tensor], meta: dict[str, Any], path: st
             tmp.unlink()
 
 
-def read_file(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """All tensors and the metadata of a checkpoint, with errors that name the file and the problem."""
+def read_file(path: str | Path, tensors: bool = True) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """All tensors (none if `tensors` is False: the metadata alone, cheap) and the metadata of a checkpoint, with
+    errors that name the file and the problem."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
     try:
         with safe_open(str(path), framework="pt") as f:
             raw_meta = (f.metadata() or {}).get("rtidp")
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
+            found = {k: f.get_tensor(k) for k in f.keys()} if tensors else {}
     except (SafetensorError, OSError, RuntimeError) as e:
         raise CheckpointError(f"{path}: not a readable safetensors file (truncated or corrupt?): {e}") from e
     if raw_meta is None:
@@ -71,7 +72,7 @@ def read_file(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]
         raise CheckpointError(f"{path}: metadata field 'format' is {meta.get('format')!r}, expected {FORMAT!r}")
     if meta.get("version") != VERSION:
         raise CheckpointError(f"{path}: metadata field 'version' is {meta.get('version')!r}, expected {VERSION}")
-    return tensors, meta
+    return found, meta
 
 
 def policy_tensors(policy: DiffusionPolicy, weights: dict[str, dict[str, torch.Tensor]] | None = None,
@@ -131,16 +132,25 @@ def _check_group(path: Path, prefix: str, found: dict[str, torch.Tensor], expect
             raise CheckpointError(f"{path}: tensor '{prefix}/{k}' contains NaN or inf")
 
 
-def policy_from_tensors(path: Path, tensors: dict[str, torch.Tensor], meta: dict[str, Any], prefix: str = "") -> DiffusionPolicy:
-    """The policy a file describes, with the network groups named `prefix` + name ("train_": a training file's
-    raw weights; "": the inference weights)."""
+def config_of(path: Path, meta: dict[str, Any]) -> PolicyConfig:
+    """The policy config a file's metadata holds, or the CheckpointError that names what is wrong with it."""
     if "config" not in meta:
         raise CheckpointError(f"{path}: metadata field 'config' is missing")
     try:
-        cfg = PolicyConfig.from_dict(meta["config"])
+        return PolicyConfig.from_dict(meta["config"])
     except (ConfigError, TypeError) as e:
         raise CheckpointError(f"{path}: metadata field 'config' is invalid: {e}") from e
-    policy = DiffusionPolicy(cfg)
+
+
+def read_config(path: str | Path) -> PolicyConfig:
+    """A checkpoint's policy config, read from its metadata without loading a tensor."""
+    return config_of(Path(path), read_file(path, tensors=False)[1])
+
+
+def policy_from_tensors(path: Path, tensors: dict[str, torch.Tensor], meta: dict[str, Any], prefix: str = "") -> DiffusionPolicy:
+    """The policy a file describes, with the network groups named `prefix` + name ("train_": a training file's
+    raw weights; "": the inference weights)."""
+    policy = DiffusionPolicy(config_of(path, meta))
     for name, module in (
         *((prefix + n, net) for n, net in policy.networks().items()),
         ("obs_normalizer", policy.obs_normalizer),

@@ -56,8 +56,6 @@ def load_method(path: str | Path) -> dict[str, Any]:
     if not isinstance(method, dict) or sorted(set(method) - set(METHOD_KEYS)):
         raise StepsFileError(f"{path}: 'sampler' may hold only {list(METHOD_KEYS)}, got {method!r}")
     method = {"execute": "one", **{k: v for k, v in method.items() if v is not None}}
-    if "escalate_steps" in method:
-        method["escalate_steps"] = tuple(method["escalate_steps"])
     n = data.get("n_action_steps")
     if n is not None:
         if not is_int(n) or n < 1:
@@ -71,7 +69,7 @@ def load_spec(path: str | Path) -> tuple[SamplerSpec, int | None]:
     method = load_method(path)
     n = method.pop("n_action_steps", None)
     try:
-        return SamplerSpec("rti", rti_steps=tuple(load_steps(path)), **method), n
+        return SamplerSpec.from_dict({"kind": "rti", "rti_steps": load_steps(path), **method}), n  # lists -> tuples
     except (TypeError, ValueError) as e:
         raise StepsFileError(f"{path}: {e}") from e
 

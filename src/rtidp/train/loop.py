@@ -22,6 +22,7 @@ from rtidp.model.checkpoint import (
     FORMAT,
     VERSION,
     CheckpointError,
+    config_of,
     atomic_save,
     group,
     load_policy,
@@ -153,7 +154,7 @@ class Trainer:
         tensors, meta = read_file(path)
         if meta.get("kind") != "train":
             raise CheckpointError(f"{path}: metadata field 'kind' is {meta.get('kind')!r}; --resume needs a training checkpoint")
-        saved = PolicyConfig.from_dict(meta["config"])
+        saved = config_of(path, meta)
         c = self.cfg
         if (saved.model, saved.noise, saved.data, saved.method, saved.vision) != (c.model, c.noise, c.data, c.method, c.vision):
             raise CheckpointError(f"{path}: metadata field 'config' (model/noise/data/method/vision) differs from the run's config")
