@@ -3,15 +3,16 @@
 For each configuration a fresh `rtidp serve` process is started (its own port), the sessions connect and run their
 episodes in threads of this process (one Push-T env each, `--rate-hz` wall clock), then the server gets SIGTERM.
 Configurations: `sync` (openpi's unmodified WebsocketClientPolicy, asking for the next chunk only when the current one
-has run out; micro-batching off), `sync-batch` (the same with --batch-window-ms), `async` (rtidp's PolicyClient in
-async mode, Real-Time Chunking's inference-delay handling), `async-batch`; and `overhead` (one session, back-to-back
-requests, no env: round trip minus the server's infer_ms at batch 1). Reported per configuration: each session's
+has run out; the server's defaults: requests queued while it is busy denoised as one batch), `sync-alone` (the same
+with --max-batch 1: every request alone), `sync-batch` (with --batch-window-ms), `async`, `async-alone`, `async-batch`
+(rtidp's PolicyClient in async mode, Real-Time Chunking's inference-delay handling); and `overhead` (one session,
+back-to-back requests, no env: round trip minus the server's infer_ms at batch 1). Reported per configuration: each session's
 score (max reward per episode), client round trip p50 / p99 and server infer_ms p50 / p99 of the warm requests (an
 episode's first, a full denoise the robot awaits at rest, is reported apart), deadline misses (control ticks after
 an episode's first that ended after the next was due), dropped actions and stalls (async), server memory before /
 after the timed traffic.
 
-  python scripts/serve_bench.py --sessions 16 --configs sync,sync-batch,async,async-batch,overhead \
+  python scripts/serve_bench.py --sessions 16 --configs sync,sync-alone,sync-batch,async,overhead \
       --out results/serve/bench.json
   python scripts/serve_bench.py --sessions 2 --max-steps 40 --warmup-steps 8 --configs sync,async,overhead \
       --overhead-calls 30 --server-arg=--backend --server-arg=eager --out results/serve/tiny_eager.json
@@ -36,7 +37,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-CONFIGS = ("sync", "sync-batch", "async", "async-batch", "overhead")
+CONFIGS = ("sync", "sync-alone", "sync-batch", "async", "async-alone", "async-batch", "overhead")
 
 
 def cpu_name() -> str:
@@ -59,10 +60,10 @@ def pct(values: list[float], q: float) -> float | None:
 class Server:
     """`rtidp serve` in a child process on a free loopback port."""
 
-    def __init__(self, args: argparse.Namespace, window_ms: float) -> None:
+    def __init__(self, args: argparse.Namespace, window_ms: float, max_batch: int) -> None:
         cmd = [sys.executable, "-m", "rtidp.cli", "serve", *([args.checkpoint] if args.checkpoint else []),
                "--port", "0", "--seed", str(args.seed), "--batch-window-ms", str(window_ms),
-               "--max-batch", str(max(1, args.sessions)), *args.server_arg]
+               "--max-batch", str(max_batch), *args.server_arg]
         self.cmd = cmd
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
         line = self.proc.stdout.readline()  # type: ignore[union-attr]
@@ -270,7 +271,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--rate-hz must be > 0 and --batch-window-ms >= 0")
     rows = []
     for kind in configs:
-        server = Server(args, args.batch_window_ms if kind.endswith("-batch") else 0.0)
+        server = Server(args, args.batch_window_ms if kind.endswith("-batch") else 0.0,
+                        1 if kind.endswith("-alone") else max(1, args.sessions))
         print(server.banner, file=sys.stderr)
         try:
             if kind == "overhead":

@@ -143,22 +143,24 @@ def stream_beside(server, n_noisy: int, obs, resets) -> tuple[np.ndarray, list[d
         assert not errors, errors
 
 
-@pytest.mark.parametrize("window_ms", [0.0, 200.0])
-def test_session_stream_is_isolated_from_seven_noisy_sessions(window_ms):
+@pytest.mark.parametrize("window_ms, max_batch", [(0.0, 1), (0.0, 8), (200.0, 8)])
+def test_session_stream_is_isolated_from_seven_noisy_sessions(window_ms, max_batch):
     """One session's 40 actions (two episodes) alone, then beside 7 sessions sending random observations, resets and
-    bad requests: identical without batching; with micro-batching (a batch of 8 goes as soon as all 8 sessions wait,
-    so it batches with them) equal to 1e-5, its noise being its own."""
+    bad requests: identical without batching (--max-batch 1); with micro-batching (the requests queued meanwhile, or a
+    200 ms window, so that it batches with them) equal to 1e-5, its noise being its own."""
     policy, proto = tiny_proto()
     obs, resets = observations(40, seed=1), (20,)
-    with running(policy, proto, batch_window_ms=window_ms, max_batch=8) as server:
+    with running(policy, proto, batch_window_ms=window_ms, max_batch=max_batch) as server:
         alone, _ = stream_beside(server, 0, obs, resets)
-    with running(policy, proto, batch_window_ms=window_ms, max_batch=8) as server:
+    with running(policy, proto, batch_window_ms=window_ms, max_batch=max_batch) as server:
         crowded, replies = stream_beside(server, 7, obs, resets)
         assert server.opened == 8
     if window_ms:
         assert max(r["server_timing"]["batch"] for r in replies) > 1
+    if max_batch > 1:
         np.testing.assert_allclose(crowded, alone, atol=BATCH_ATOL, rtol=0)
     else:
+        assert max(r["server_timing"]["batch"] for r in replies) == 1
         np.testing.assert_array_equal(crowded, alone)
     np.testing.assert_allclose(alone, local_actions(policy, obs, resets), atol=1e-6, rtol=0)
 
@@ -284,21 +286,42 @@ def test_readme_serve_figures_equal_their_results_file():
     assert f"p50 {o['overhead_ms_p50']:.1f} ms, p99 {o['overhead_ms_p99']:.1f} ms" in readme
 
 
-def test_warm_predictions_go_before_queued_episode_starts():
-    import asyncio
+def test_warm_requests_go_before_episode_starts_and_between_their_steps(monkeypatch):
+    """Queued warm requests run before queued episode starts; the starts queued together run as one batch; a warm
+    request arriving during a start runs at its next denoising step, not after it."""
+    import types
 
-    from rtidp.serve.server import FIRST, WARM, InferenceThread
+    import rtidp.serve.server as srv
+    from rtidp.sampling.base import between_steps
 
-    async def main() -> list[str]:
-        worker, ran, gate = InferenceThread(), [], threading.Event()
-        busy = worker.submit(WARM, gate.wait)
-        jobs = [worker.submit(p, ran.append, name) for p, name in ((FIRST, "first a"), (WARM, "warm"), (FIRST, "first b"))]
-        gate.set()
-        await asyncio.gather(busy, *jobs)
-        worker.shutdown()
-        return ran
+    ran, gate = [], threading.Event()
+    sched = srv.Scheduler(max_batch=8)
 
-    assert asyncio.run(main()) == ["warm", "first a", "first b"]
+    def item(name: str, first: bool):
+        return types.SimpleNamespace(name=name, fresh=first), types.SimpleNamespace(reset=False)
+
+    def fake_batch(items):
+        names = "+".join(s.name for s, _ in items)
+        ran.append(names)
+        if names == "busy":
+            gate.wait(10)
+        if items[0][0].fresh:
+            late = sched.put(*item("late warm", False))
+            for k in range(3):
+                between_steps()
+                ran.append(f"step {k}")
+            assert late.done()
+        return [{"name": s.name} for s, _ in items]
+
+    monkeypatch.setattr(srv, "run_batch", fake_batch)
+    futs = [sched.put(*item("busy", False))]
+    time.sleep(0.1)  # the thread is inside "busy"
+    futs += [sched.put(*item(n, f)) for n, f in (("first a", True), ("warm", False), ("first b", True))]
+    gate.set()
+    for f in futs:
+        f.result(10)
+    sched.shutdown()
+    assert ran == ["busy", "warm", "first a+first b", "late warm", "step 0", "step 1", "step 2"]
 
 
 def test_a_batch_whose_draws_do_not_split_by_row_runs_one_by_one():

@@ -37,9 +37,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help=f"how the network runs, as for `rtidp eval` (default: {DEFAULT_BACKEND}, or $RTIDP_BACKEND)")
     p.add_argument("--threads", type=int, help="torch threads of the inference thread (default: torch's, all cores)")
     p.add_argument("--batch-window-ms", type=float, default=0.0,
-                   help="micro-batching: requests arriving within this many ms of the first are denoised as one "
-                        "batch (0: off, each request alone)")
-    p.add_argument("--max-batch", type=int, default=16, help="micro-batching: most requests in one batch")
+                   help="micro-batching: also wait this many ms after a request arrives for others to join its batch "
+                        "(0: batch only the requests that queued while the previous batch ran)")
+    p.add_argument("--max-batch", type=int, default=16,
+                   help="micro-batching: most requests denoised as one batch (1: each request alone)")
     p.add_argument("--max-message-bytes", type=int,
                    help="largest frame accepted; a larger one closes its connection with 1009 (default: four full "
                         "float64 observation windows, at least 64 KiB)")

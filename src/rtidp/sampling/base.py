@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+import threading
+from contextlib import contextmanager
+from typing import Callable, Iterator, Protocol, runtime_checkable
 
 import torch
 
@@ -52,3 +54,30 @@ class WarmSampler(Protocol):
             generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(next chunks (B, T, A), network evaluations of each row (B,))."""
         ...
+
+
+_hooks = threading.local()
+
+
+def between_steps() -> None:
+    """A pause point: long samplers call it after each denoising step. It runs the hook this thread installed with
+    `pausing` (a server runs its robots' queued short predictions there, so an episode start delays them by one
+    step, not a whole denoise), else nothing. The hook is off while it runs, so its own predictions do not recurse."""
+    hook = getattr(_hooks, "hook", None)
+    if hook is not None:
+        _hooks.hook = None
+        try:
+            hook()
+        finally:
+            _hooks.hook = hook
+
+
+@contextmanager
+def pausing(hook: Callable[[], None]) -> Iterator[None]:
+    """Within the block, this thread's `between_steps` calls run `hook`."""
+    before = getattr(_hooks, "hook", None)
+    _hooks.hook = hook
+    try:
+        yield
+    finally:
+        _hooks.hook = before

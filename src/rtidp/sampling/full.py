@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from diffusers import DDPMScheduler
 
-from rtidp.sampling.base import EpsFn
+from rtidp.sampling.base import EpsFn, between_steps
 from rtidp.sampling.ddpm_step import DDPMStep
 from rtidp.validate import is_int
 from rtidp.sampling.noise import Schedule, ddim_scheduler, ddpm_scheduler, noise_config, num_train_timesteps
@@ -59,9 +59,10 @@ class FullSampler:
         timesteps: torch.Tensor,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """Run the scheduler's reverse step over `timesteps` starting from sample `x`."""
+        """Run the scheduler's reverse step over `timesteps` starting from sample `x` (a pause point after each)."""
         for t in timesteps:
             x = self.step(eps(x, t, global_cond), t, x, generator)
+            between_steps()
         return x
 
 

@@ -2,7 +2,8 @@
 
 Built on `websockets` (asyncio). Each connection is a Session (rtidp.serve.session); predictions run on one inference
 thread, never on the event loop, so a slow prediction delays no other connection's handshake, health check or error
-reply; queued warm predictions go before queued episode starts (full denoises). The handshake is checked before any policy work: GET /healthz answers 200, and with an API key every other
+reply; queued requests are denoised together, warm predictions before episode starts (full denoises), and between
+an episode start's denoising steps (Scheduler). The handshake is checked before any policy work: GET /healthz answers 200, and with an API key every other
 request needs `Authorization: Api-Key <key>` (compared in constant time) or is answered 401.
 """
 
@@ -11,11 +12,11 @@ from __future__ import annotations
 import asyncio
 import hmac
 import ipaddress
-import itertools
 import logging
-import queue
 import socket
 import threading
+import time
+from collections import deque
 from concurrent.futures import Future
 from dataclasses import dataclass
 from http import HTTPStatus
@@ -27,6 +28,7 @@ from websockets.frames import CloseCode
 from websockets.http11 import Request as HttpRequest
 from websockets.http11 import Response
 
+from rtidp.sampling.base import pausing
 from rtidp.serve.batch import run_batch
 from rtidp.serve.session import Request, RequestError, Session, metadata, parse_request
 from rtidp.serve.wire import WireError, pack, unpack
@@ -61,8 +63,8 @@ def default_max_message_bytes(ctl: "RTIController") -> int:
 @dataclass(frozen=True)
 class ServeConfig:
     """Where and how a policy is served. api_key None: no authentication, which only a loopback host allows.
-    batch_window_ms 0: every request predicts alone; > 0: requests arriving within the window (at most max_batch)
-    are denoised as one batch. max_message_bytes None: default_max_message_bytes of the policy."""
+    Requests queued while the inference thread is busy are denoised as one batch of at most max_batch (1: each
+    alone); batch_window_ms > 0 also waits that long after a request arrives for others to join it. max_message_bytes None: default_max_message_bytes of the policy."""
 
     host: str = "127.0.0.1"
     port: int = 8000
@@ -95,91 +97,101 @@ def _reason(text: str) -> str:
 
 WARM, FIRST = 0, 1
 """Priorities on the inference thread: warm predictions (robots moving) before an episode's first, a full denoise
-(its robot waits at rest); a running prediction is never interrupted."""
+(its robot waits at rest)."""
 
-
-class InferenceThread:
-    """The one thread predictions run on, taking queued jobs by priority, then in arrival order."""
-
-    def __init__(self) -> None:
-        self.jobs: queue.PriorityQueue = queue.PriorityQueue()
-        self.order = itertools.count()
-        self.thread = threading.Thread(target=self._work, name="rtidp-infer", daemon=True)
-        self.thread.start()
-
-    def submit(self, priority: int, fn: Callable[..., Any], *args: Any) -> asyncio.Future:
-        """Run fn(*args) on the thread; the result as an asyncio future of the running loop."""
-        fut: Future = Future()
-        self.jobs.put((priority, next(self.order), fut, fn, args))
-        return asyncio.wrap_future(fut)
-
-    def _work(self) -> None:
-        while True:
-            _, _, fut, fn, args = self.jobs.get()
-            if fn is None:
-                return
-            if fut.set_running_or_notify_cancel():
-                try:
-                    fut.set_result(fn(*args))
-                except BaseException as e:  # noqa: BLE001 - handed to the request's handler
-                    fut.set_exception(e)
-            del fut, fn, args  # a finished job holds no session alive while the thread waits for the next
-
-    def shutdown(self) -> None:
-        """Finish every queued job, then stop."""
-        self.jobs.put((FIRST + 1, next(self.order), None, None, ()))
-        self.thread.join()
+Job = tuple[Session, Request, Future]
 
 
 def priority(session: Session, req: Request) -> int:
     return FIRST if req.reset or session.fresh else WARM
 
 
-class Batcher:
-    """Collects requests for `window_s` after the first arrives (or until `max_batch` wait), then runs them on the
-    inference thread as two batches: the warm predictions, and the episodes' first."""
+class Scheduler:
+    """The one thread predictions run on. Requests queue by priority; when the thread is free it takes every queued
+    request of the higher priority (at most max_batch; with window_s > 0 it first waits up to window_s after the
+    oldest arrived for more) and denoises them as one batch (rtidp.serve.batch). Warm requests that arrive while an
+    episode's first prediction runs are served between its denoising steps (rtidp.sampling.base.between_steps), so
+    a robot in motion waits for one step of a full denoise, not all of it."""
 
-    def __init__(self, worker: InferenceThread, window_s: float, max_batch: int) -> None:
-        self.worker, self.window_s, self.max_batch = worker, window_s, max_batch
-        self.pending: list[tuple[Session, Request, asyncio.Future]] = []
-        self.timer: asyncio.TimerHandle | None = None
+    def __init__(self, window_s: float = 0.0, max_batch: int = 16) -> None:
+        self.window_s, self.max_batch = window_s, max_batch
+        self.cond = threading.Condition()
+        self.queues: dict[int, deque[tuple[Job, float]]] = {WARM: deque(), FIRST: deque()}
+        self.closing = False
+        self.thread = threading.Thread(target=self._work, name="rtidp-infer", daemon=True)
+        self.thread.start()
+
+    def put(self, session: Session, req: Request) -> Future:
+        """Queue one request (from any thread); its reply (or error) as a concurrent future."""
+        fut: Future = Future()
+        with self.cond:
+            if self.closing:
+                raise RuntimeError("the server is shutting down")
+            self.queues[priority(session, req)].append(((session, req, fut), time.monotonic()))
+            self.cond.notify()
+        return fut
 
     async def submit(self, session: Session, req: Request) -> dict:
-        loop = asyncio.get_running_loop()
-        fut: asyncio.Future = loop.create_future()
-        self.pending.append((session, req, fut))
-        if len(self.pending) >= self.max_batch:
-            self.flush()
-        elif self.timer is None:
-            self.timer = loop.call_later(self.window_s, self.flush)
-        return await fut
+        return await asyncio.wrap_future(self.put(session, req))
 
-    def flush(self) -> None:
-        if self.timer is not None:
-            self.timer.cancel()
-            self.timer = None
-        items, self.pending = self.pending[: self.max_batch], self.pending[self.max_batch :]
-        if self.pending:
-            self.timer = asyncio.get_running_loop().call_later(self.window_s, self.flush)
-        for prio in (WARM, FIRST):
-            group = [item for item in items if priority(item[0], item[1]) == prio]
-            if group:
-                self._run(prio, group)
+    def _take(self, prio: int) -> list[Job]:
+        q = self.queues[prio]
+        return [q.popleft()[0] for _ in range(min(len(q), self.max_batch))]
 
-    def _run(self, prio: int, items: list[tuple[Session, Request, asyncio.Future]]) -> None:
-        work = self.worker.submit(prio, run_batch, [(s, r) for s, r, _ in items])
+    def _next(self) -> tuple[int, list[Job]] | None:
+        """The next batch to run (under the lock), None once closing with nothing queued."""
+        with self.cond:
+            while not (self.queues[WARM] or self.queues[FIRST]):
+                if self.closing:
+                    return None
+                self.cond.wait()
+            prio = WARM if self.queues[WARM] else FIRST
+            if self.window_s > 0:
+                deadline = self.queues[prio][0][1] + self.window_s
+                while len(self.queues[prio]) < self.max_batch and not self.closing:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        break
+                    self.cond.wait(left)
+                prio = WARM if self.queues[WARM] else FIRST  # a warm request that came meanwhile goes first
+            return prio, self._take(prio)
 
-        def done(f: asyncio.Future) -> None:
-            results = f.result() if f.exception() is None else [f.exception()] * len(items)
-            for (_, _, fut), r in zip(items, results):
-                if fut.done():
-                    continue
-                if isinstance(r, BaseException):
-                    fut.set_exception(r)
-                else:
-                    fut.set_result(r)
+    def _work(self) -> None:
+        while (batch := self._next()) is not None:
+            prio, jobs = batch
+            if prio == FIRST:
+                with pausing(self._warm_between_steps):
+                    self._run(jobs)
+            else:
+                self._run(jobs)
+            del batch, jobs  # a finished batch holds no session alive while the thread waits for the next
 
-        work.add_done_callback(done)
+    def _warm_between_steps(self) -> None:
+        with self.cond:
+            jobs = self._take(WARM)
+        if jobs:
+            self._run(jobs)
+
+    @staticmethod
+    def _run(jobs: list[Job]) -> None:
+        try:
+            results: list[Any] = run_batch([(s, r) for s, r, _ in jobs])
+        except BaseException as e:  # noqa: BLE001 - handed to the requests' handlers
+            results = [e] * len(jobs)
+        for (_, _, fut), r in zip(jobs, results):
+            if not fut.set_running_or_notify_cancel():
+                continue
+            if isinstance(r, BaseException):
+                fut.set_exception(r)
+            else:
+                fut.set_result(r)
+
+    def shutdown(self) -> None:
+        """Finish every queued request, then stop."""
+        with self.cond:
+            self.closing = True
+            self.cond.notify()
+        self.thread.join()
 
 
 class PolicyServer:
@@ -194,8 +206,7 @@ class PolicyServer:
         self._meta_frame = pack(self.meta)
         self.sessions: dict[int, Session] = {}  # the open connections' sessions
         self.opened = 0  # sessions ever opened (a refused handshake opens none)
-        self.worker: InferenceThread | None = None  # started by serve()
-        self.batcher: Batcher | None = None
+        self.scheduler: Scheduler | None = None  # started by serve()
         self.port: int | None = None
         self._expected = None if cfg.api_key is None else f"Api-Key {cfg.api_key}".encode()
 
@@ -229,9 +240,7 @@ class PolicyServer:
 
     # ----- a connection -----
     async def infer(self, session: Session, req: Request) -> dict:
-        if self.batcher is not None:
-            return await self.batcher.submit(session, req)
-        return await self.worker.submit(priority(session, req), session.step, req)  # type: ignore[union-attr]
+        return await self.scheduler.submit(session, req)  # type: ignore[union-attr]
 
     async def handler(self, conn: ServerConnection) -> None:
         self.opened += 1
@@ -274,9 +283,7 @@ class PolicyServer:
     async def serve(self, stop: Awaitable[Any], ready: Callable[[int], None] | None = None) -> None:
         """Serve until `stop` completes, then send every client a close frame (1001, going away), wait for the
         connections and the inference thread to finish."""
-        self.worker = InferenceThread()
-        if self.cfg.batch_window_ms:
-            self.batcher = Batcher(self.worker, self.cfg.batch_window_ms / 1000.0, self.cfg.max_batch)
+        self.scheduler = Scheduler(self.cfg.batch_window_ms / 1000.0, self.cfg.max_batch)
         try:
             try:
                 server = await serve(self.handler, self.cfg.host, self.cfg.port, process_request=self.process_request,
@@ -292,7 +299,7 @@ class PolicyServer:
                 server.close()  # close frames (1001) to every client
                 await server.wait_closed()
         finally:
-            self.worker.shutdown()
+            self.scheduler.shutdown()
 
 
 def run_server(server: PolicyServer, announce: Callable[[int], None] | None = None) -> int:

@@ -8,6 +8,7 @@ import math
 import os
 import re
 import time
+from dataclasses import fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -149,8 +150,10 @@ class Trainer:
             raise CheckpointError(f"{path}: metadata field 'kind' is {meta.get('kind')!r}; --resume needs a training checkpoint")
         saved = config_of(path, meta)
         c = self.cfg
-        if (saved.model, saved.noise, saved.data, saved.method, saved.vision) != (c.model, c.noise, c.data, c.method, c.vision):
-            raise CheckpointError(f"{path}: metadata field 'config' (model/noise/data/method/vision) differs from the run's config")
+        differ = _differences(saved, c, ("model", "noise", "data", "method", "vision"))
+        if differ:
+            hint = f" (it was trained on --dataset {saved.data.path})" if "data.path" in differ else ""
+            raise CheckpointError(f"{path}: the run's config differs from the checkpoint's in {', '.join(differ)}{hint}")
         ema_policy = policy_from_tensors(path, tensors, meta)
         raw = policy_from_tensors(path, tensors, meta, prefix="train_")
         for name, net in self.nets.items():
@@ -291,3 +294,15 @@ def plot_loss(log: list[dict[str, float]], path: Path) -> None:
     fig.savefig(tmp, dpi=100)
     plt.close(fig)
     tmp.replace(path)
+
+
+def _differences(a: Any, b: Any, parts: tuple[str, ...]) -> list[str]:
+    """The dotted names of `parts` (fields of two configs, one level down where both are dataclasses) that differ."""
+    out = []
+    for part in parts:
+        x, y = getattr(a, part), getattr(b, part)
+        if is_dataclass(x) and is_dataclass(y) and type(x) is type(y):
+            out += [f"{part}.{f.name}" for f in fields(x) if getattr(x, f.name) != getattr(y, f.name)]
+        elif x != y:
+            out.append(part)
+    return out
