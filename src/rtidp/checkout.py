@@ -27,3 +27,7 @@ def set_checkout_defaults() -> None:
     found = next((p for p in PUSHT_COPIES if p.exists()), PUSHT_COPIES[0])
     os.environ.setdefault(PUSHT_ZARR_ENV, str(found))
     os.environ.setdefault(DATA_ROOT_ENV, str(CHECKOUT))
+
+
+BLOCKPUSH_DEMOS = CHECKOUT / "data" / "blockpush_demos.zarr"
+"""Where `rtidp demos blockpush` writes by default: the file configs/blockpush.json's data.path names."""

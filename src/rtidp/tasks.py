@@ -9,6 +9,8 @@ PUSHT_IMAGE = "pusht_image"  # the 96x96 frame + agent position (rtidp.envs.push
 GYM_PUSHT_STATE = "gym_pusht_state"  # gym-pusht's environment_state_agent_pos, LeRobot's order (rtidp.envs.gym_pusht)
 PUSHT_TASKS = (PUSHT, PUSHT_IMAGE, GYM_PUSHT_STATE)
 PUSHT_MAX_STEPS = 300  # Diffusion Policy's Push-T episode cap
+BLOCKPUSH = "blockpush"  # Diffusion Policy's multimodal BlockPush, low-dim (rtidp.envs.blockpush, needs pybullet)
+BLOCKPUSH_OBS_DIM, BLOCKPUSH_MAX_STEPS = 16, 350
 
 OBS_KEYS = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 ROBOSUITE_ENV_TYPE = 1  # robomimic's EnvType.ROBOSUITE_TYPE, as stored in a dataset's env_args
@@ -43,11 +45,13 @@ def task_spec(task: str) -> TaskSpec:
 
 
 def available_tasks() -> list[str]:
-    return [*PUSHT_TASKS, *TASKS]
+    return [*PUSHT_TASKS, BLOCKPUSH, *TASKS]
 
 
 def default_max_steps(task: str) -> int:
     """Diffusion Policy's episode cap for the task."""
+    if task == BLOCKPUSH:
+        return BLOCKPUSH_MAX_STEPS
     return PUSHT_MAX_STEPS if task in PUSHT_TASKS else task_spec(task).max_steps
 
 

@@ -13,7 +13,7 @@ from rtidp.data.gym_pusht_state import gym_pusht_obs
 from rtidp.data.replay import DatasetError, ReplayBuffer, pusht_image_obs, pusht_lowdim_obs
 from rtidp.data.robomimic_hdf5 import LowdimDemos, read_lowdim
 from rtidp.data.windows import downsample_mask, val_mask, window_indices
-from rtidp.tasks import OBS_KEYS, PUSHT_TASKS, TASKS as ROBOMIMIC_TASKS
+from rtidp.tasks import BLOCKPUSH, OBS_KEYS, PUSHT_TASKS, TASKS as ROBOMIMIC_TASKS
 
 
 @dataclass
@@ -48,6 +48,8 @@ def check_dataset(cfg: PolicyConfig) -> Path:
 
     if cfg.task in ROBOMIMIC_TASKS and not cfg.data.path:
         raise DatasetError(f"task {cfg.task!r} needs data.path: a robomimic hdf5 file (make one with `rtidp demos`)")
+    if cfg.task == BLOCKPUSH and not cfg.data.path:
+        raise DatasetError(f"task {BLOCKPUSH} needs data.path: a zarr replay buffer (make one with `rtidp demos {BLOCKPUSH}`)")
     path = cfg.data.resolved_path()
     if not path.exists():
         hint = HOW if cfg.task in PUSHT_TASKS else f"make it with `rtidp demos {cfg.task}` or give --dataset"
@@ -58,7 +60,7 @@ def check_dataset(cfg: PolicyConfig) -> Path:
 def load_task_arrays(cfg: PolicyConfig) -> tuple[ReplayBuffer | LowdimDemos, np.ndarray, np.ndarray]:
     """Observation and action arrays of the configured task, checked against the model's dimensions.
 
-    pusht_state reads Diffusion Policy's zarr replay buffer; the robosuite tasks read a robomimic hdf5 file
+    pusht_state and blockpush read Diffusion Policy's zarr replay buffer; the robosuite tasks read a robomimic hdf5 file
     (ours from `rtidp demos`, or a real robomimic low_dim.hdf5) with DP's low-dim observation keys.
     """
     check_dataset(cfg)
@@ -66,13 +68,16 @@ def load_task_arrays(cfg: PolicyConfig) -> tuple[ReplayBuffer | LowdimDemos, np.
         buffer: ReplayBuffer | LowdimDemos = ReplayBuffer(cfg.data.resolved_path())
         obs = {"pusht_state": pusht_lowdim_obs, "gym_pusht_state": gym_pusht_obs}.get(cfg.task, pusht_image_obs)(buffer)  # type: ignore[arg-type]
         action = buffer.get("action").astype(np.float32)  # type: ignore[union-attr]
+    elif cfg.task == BLOCKPUSH:  # DP's multimodal_push_seed.zarr layout: data/obs (N, 16), data/action (N, 2)
+        buffer = ReplayBuffer(cfg.data.resolved_path())
+        obs, action = buffer.get("obs").astype(np.float32), buffer.get("action").astype(np.float32)
     elif cfg.task in ROBOMIMIC_TASKS:
         if not cfg.data.path:
             raise DatasetError(f"task {cfg.task!r} needs data.path: a robomimic hdf5 file (make one with `rtidp demos`)")
         buffer = read_lowdim(cfg.data.resolved_path(), OBS_KEYS)
         obs, action = buffer.obs, buffer.action
     else:
-        raise DatasetError(f"unknown task {cfg.task!r}; available: {[*PUSHT_TASKS, *ROBOMIMIC_TASKS]}")
+        raise DatasetError(f"unknown task {cfg.task!r}; available: {[*PUSHT_TASKS, BLOCKPUSH, *ROBOMIMIC_TASKS]}")
     for name, arr in (("obs", obs), ("action", action)):
         check_array(cfg, buffer.path, name, arr)
     for d in cfg.discrete.dims:

@@ -1,7 +1,9 @@
-"""Read-only access to a diffusion_policy replay buffer stored as zarr (`data/<key>`, `meta/episode_ends`)."""
+"""A diffusion_policy replay buffer stored as zarr (`data/<key>`, `meta/episode_ends`): read access, and
+`write_replay` for the buffers rtidp makes (BlockPush demonstrations)."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -77,6 +79,34 @@ class ReplayBuffer:
             raise IndexError(f"episode {i} out of range [0, {self.n_episodes})")
         start = 0 if i == 0 else int(self.episode_ends[i - 1])
         return np.asarray(self.root["data"][key][start : int(self.episode_ends[i])])
+
+
+def write_replay(path: str | Path, episodes: list[dict[str, np.ndarray]], attrs: dict | None = None) -> Path:
+    """Write episodes (each key -> (n_steps, ...) array, every episode the same keys) back to back as DP's
+    ReplayBuffer does; built beside `path` and renamed, so a crash leaves no half store. `attrs`: the root's attrs."""
+    if not episodes:
+        raise ValueError("no episodes to write")
+    keys = sorted(episodes[0])
+    for i, ep in enumerate(episodes):
+        if sorted(ep) != keys:
+            raise ValueError(f"episode {i} has keys {sorted(ep)}, episode 0 has {keys}")
+        lengths = {k: len(v) for k, v in ep.items()}
+        if len(set(lengths.values())) != 1 or min(lengths.values()) == 0:
+            raise ValueError(f"episode {i}: its arrays must have one non-zero length, got {lengths}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    root = zarr.open(str(tmp), mode="w")
+    for k in keys:
+        root.create_dataset(f"data/{k}", data=np.concatenate([ep[k] for ep in episodes]))
+    root.create_dataset("meta/episode_ends", data=np.cumsum([len(ep[keys[0]]) for ep in episodes]).astype(np.int64))
+    root.attrs.update(attrs or {})
+    if path.exists():
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
+    tmp.rename(path)
+    return path
 
 
 def pusht_lowdim_obs(buffer: ReplayBuffer) -> np.ndarray:

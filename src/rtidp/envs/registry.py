@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-from rtidp.tasks import PUSHT_MAX_STEPS, TASKS, available_tasks, default_max_steps  # noqa: F401 (re-exported)
+from rtidp.tasks import BLOCKPUSH, PUSHT_MAX_STEPS, TASKS, available_tasks, default_max_steps  # noqa: F401 (re-exported)
 
 
 def check_simulator(task: str) -> None:
-    """The task's simulator is installed (robosuite tasks need the optional extra), else a ValueError saying how to
-    install it: checked in the parent before any worker process starts, without importing the simulator."""
+    """The task's simulator is installed (robosuite tasks and BlockPush need optional extras), else a ValueError saying
+    how to install it: checked in the parent before any worker process starts, without importing the simulator."""
     import importlib.util
 
     if task not in available_tasks():
@@ -17,6 +17,10 @@ def check_simulator(task: str) -> None:
     if task in TASKS and importlib.util.find_spec("robosuite") is None:
         raise ValueError(f"task {task} needs robosuite, which is not installed; install the optional extra: "
                          "pip install -e \".[robosuite]\" (robosuite==1.5.2, mujoco==3.3.7)")
+    if task == BLOCKPUSH and importlib.util.find_spec("pybullet") is None:
+        from rtidp.envs.blockpush_task import PYBULLET_MISSING
+
+        raise ValueError(PYBULLET_MISSING)
 
 
 def make_env(task: str, start: str = "dp", max_episode_steps: int | None = None) -> gym.Env:
@@ -36,6 +40,10 @@ def make_env(task: str, start: str = "dp", max_episode_steps: int | None = None)
         from rtidp.envs.gym_pusht import GymPushTStateEnv
 
         return GymPushTStateEnv(start=start, max_episode_steps=steps)  # type: ignore[arg-type]
+    if task == BLOCKPUSH:
+        from rtidp.envs.blockpush import BlockPushEnv
+
+        return BlockPushEnv(max_episode_steps=steps)
     from rtidp.envs.robosuite_lowdim import RobosuiteLowdimEnv
 
     return RobosuiteLowdimEnv(task, max_episode_steps=steps)
