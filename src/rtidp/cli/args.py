@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 from rtidp.checkout import bundled_checkpoint
 from rtidp.kinds import sampler_kinds
-from rtidp.sampling.names import EXECUTE, GUESS_MODES, PRESET_NAMES, STEP_KINDS, TAILS  # noqa: F401 (re-exported)
+from rtidp.sampling.names import EXECUTE, FLOW_SOLVERS, GUESS_MODES, PRESET_NAMES, STEP_KINDS, TAILS  # noqa: F401 (re-exported)
 
 if TYPE_CHECKING:
     from rtidp.sampling.factory import SamplerSpec
@@ -148,6 +148,9 @@ def add_sampler_args(p: argparse.ArgumentParser, default: str) -> None:
     p.add_argument("--first-kind", choices=STEP_KINDS,
                    help="rti: sampler of each episode's first prediction, over --num-inference-steps (default: ddpm; "
                         "closed preset: ddim)")
+    p.add_argument("--solver", choices=FLOW_SOLVERS,
+                   help="rti on a flow policy: the ODE solver of RTI-flow's first and warm predictions (default: euler; "
+                        "its --rti-steps are grid times k/N, N = the policy's num_train_timesteps)")
     add_clip_arg(p, "rti: ")
     p.add_argument("--tail", choices=TAILS,
                    help="rti: fill the shifted chunk's end by repeating its last action or extrapolating (default: repeat)")

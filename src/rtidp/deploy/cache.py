@@ -12,6 +12,7 @@ import torch
 
 if TYPE_CHECKING:
     from rtidp.model.policy import DiffusionPolicy
+    from rtidp.sampling.flow import FlowWarm
     from rtidp.sampling.rti import WarmStart
 
 CACHE_ENV = "RTIDP_CACHE"
@@ -47,7 +48,9 @@ def cache_key(weights: str, policy: "DiffusionPolicy", what: dict[str, Any]) -> 
     return hashlib.sha256(text.encode()).hexdigest()[:24]
 
 
-def warm_fields(warm: "WarmStart") -> dict[str, Any]:
+def warm_fields(warm: "WarmStart | FlowWarm") -> dict[str, Any]:
     """What a compiled warm step depends on besides the weights and the schedule."""
-    return {"steps": warm.steps, "guess": warm.guess_mode, "tail": warm.tail, "clip": warm.clip_factor,
-            "dims": warm.discrete_dims}
+    fields = {"steps": warm.steps, "guess": warm.guess_mode, "tail": warm.tail, "clip": warm.clip_factor,
+              "dims": warm.discrete_dims}
+    solver = getattr(warm, "solver", None)  # RTI-flow's ODE solver (a DDPM warm start has none: its keys unchanged)
+    return fields if solver is None else {**fields, "solver": solver}

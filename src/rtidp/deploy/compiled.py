@@ -20,11 +20,12 @@ import torch
 from rtidp.deploy import CONTROLLER_BACKENDS, DEFAULT_BACKEND
 from rtidp.deploy.auto import AUTO, Choice, choose
 from rtidp.deploy.cache import cache_dir, cache_key, warm_fields, weights_digest
-from rtidp.deploy.graph import WarmGraph, draw_noise, warm_example
+from rtidp.deploy.graph import draw_noise, warm_example, warm_graph
 from rtidp.deploy.onnx_warm import OnnxWarm
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.model.runtime import LRU, BackendMismatch, frozen_trace, kept_reference
 from rtidp.sampling.base import EpsFn, Sampler, WarmSampler
+from rtidp.sampling.flow import FlowWarm
 from rtidp.sampling.rti import WarmStart
 
 if TYPE_CHECKING:
@@ -65,10 +66,10 @@ class CompiledWarm:
     the eager warm start there (max abs difference <= atol, else BackendMismatch) and kept in the compile cache
     (on disk; in memory the MAX_GRAPHS most recently used batch sizes)."""
 
-    def __init__(self, policy: DiffusionPolicy, warm: WarmStart, atol: float = 1e-5, cache: bool = True) -> None:
+    def __init__(self, policy: DiffusionPolicy, warm: WarmStart | FlowWarm, atol: float = 1e-5, cache: bool = True) -> None:
         self.warm = warm
         self.policy = policy
-        self.graph = WarmGraph(policy, warm)
+        self.graph = warm_graph(policy, warm)
         self.atol = atol
         self.cache = cache
         self.traced = LRU()  # batch size -> graph, the MAX_GRAPHS most recent (each holds a copy of the weights)
@@ -220,10 +221,10 @@ def fast_samplers(policy: DiffusionPolicy, spec: "SamplerSpec", backend: str = D
         why = "an obs-inpainting policy's eps is more than its network"
         return FastSamplers(policy.eps, first, warm, "eager", _fell_back(backend, "eager", why))
     eps = _network(policy, backend, threads)
-    if backend not in ("graph", "onnx-graph") or not isinstance(warm, WarmStart):  # cold samplers: the network alone
+    if backend not in ("graph", "onnx-graph") or not isinstance(warm, (WarmStart, FlowWarm)):  # cold: the network alone
         return FastSamplers(eps, first, warm, backend)
     loop = "onnx" if backend == "onnx-graph" else "jit"  # what runs when the warm step is not one graph
-    if warm.fallback is not None or warm.step_kind != "ddpm":
+    if isinstance(warm, WarmStart) and (warm.fallback is not None or warm.step_kind != "ddpm"):
         why = "adaptive or DDIM warm steps run in a Python loop over the compiled network"
     else:
         try:

@@ -5,7 +5,8 @@ between them. Randomness enters as an input tensor `noise` (S, B, T, A), drawn i
 draw it from their generator (the re-noise first if any, then one draw per step with t > 0), so a graph fed
 the same draws reproduces the controller's chunks. Covered: DDPM steps with Diffusion Policy's scheduler
 settings (epsilon prediction, fixed_small variance), global-cond policies, raw/renoise guesses, both tails,
-RTI-clip. Adaptive RTI branches on data and stays in Python.
+RTI-clip; and RTI-flow's warm step (FlowWarmGraph: the guess at tau, its Euler or midpoint steps). Adaptive RTI
+branches on data and stays in Python.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from torch import nn
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.sampling.ddpm_step import DDPMStep
 from rtidp.sampling.discrete import clip_guess
+from rtidp.sampling.flow import FlowWarm, integrate, interpolate
 from rtidp.sampling.rti import WarmStart, shift_each
 
 
@@ -68,6 +70,33 @@ class WarmGraph(_Denoise):
         if self.renoise:  # WarmStart.noised with its draw given
             x = w.scheduler.add_noise(x, noise[0], torch.tensor([w.steps[0]], device=x.device))
         return self.denoise(x, cond, noise, int(self.renoise))
+
+
+class FlowWarmGraph(nn.Module):
+    """RTI-flow's warm prediction (rtidp.sampling.flow.FlowWarm) as one module, WarmGraph's forward contract; its one
+    draw (the re-noise at tau, when there is one) is noise[0]."""
+
+    def __init__(self, policy: DiffusionPolicy, warm: FlowWarm) -> None:
+        super().__init__()
+        if policy.inpaint:
+            raise ValueError("compiled predictions need a global-cond policy (obs-inpainting policies run eagerly)")
+        self.model, self.warm = policy.model, warm
+        self.renoise = warm.guess_mode == "renoise" and warm.tau > 0
+        self.n_noise = int(self.renoise)
+
+    def forward(self, cond: torch.Tensor, prev: torch.Tensor, n_executed: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        w = self.warm
+        x = shift_each(prev, n_executed, w.tail)
+        if w.clip_factor is not None:
+            x = clip_guess(x, w.discrete_dims, w.clip_factor)
+        if self.renoise:  # FlowWarm.noised with its draw given
+            x = interpolate(x, noise[0], w.tau)
+        return integrate(self.model, x, cond, w.times, w.solver, w.n_grid)
+
+
+def warm_graph(policy: DiffusionPolicy, warm: WarmStart | FlowWarm) -> WarmGraph | FlowWarmGraph:
+    """The one-module form of a warm sampler: WarmGraph for RTI's DDPM steps, FlowWarmGraph for RTI-flow's."""
+    return FlowWarmGraph(policy, warm) if isinstance(warm, FlowWarm) else WarmGraph(policy, warm)
 
 
 class FullGraph(_Denoise):

@@ -17,10 +17,11 @@ import torch
 
 from rtidp.deploy.cache import cache_dir, cache_key, warm_fields, weights_digest
 from rtidp.deploy.export import write_onnx
-from rtidp.deploy.graph import WarmGraph, draw_noise, warm_example
+from rtidp.deploy.graph import draw_noise, warm_example, warm_graph
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.model.runtime import BackendMismatch, kept_reference, ort_session
 from rtidp.sampling.base import EpsFn
+from rtidp.sampling.flow import FlowWarm
 from rtidp.sampling.rti import WarmStart
 
 ATOL = 1e-4
@@ -34,10 +35,10 @@ _AXES = {"cond": {0: "batch"}, "prev": {0: "batch"}, "n_executed": {0: "batch"},
 class OnnxWarm:
     """A WarmStart (its `run` contract) run as one exported graph by onnxruntime with `threads` intra-op threads."""
 
-    def __init__(self, policy: DiffusionPolicy, warm: WarmStart, threads: int | None = None, atol: float = ATOL,
+    def __init__(self, policy: DiffusionPolicy, warm: WarmStart | FlowWarm, threads: int | None = None, atol: float = ATOL,
                  cache: bool = True) -> None:
         t0 = time.perf_counter()
-        graph = WarmGraph(policy, warm)
+        graph = warm_graph(policy, warm)
         self.warm, self.policy, self.n_noise = warm, policy, graph.n_noise
         with tempfile.TemporaryDirectory(prefix="rtidp-onnx-") as tmp:
             if cache:

@@ -28,6 +28,7 @@ class PolicyKind:
     section: ClassVar[type | None] = None  # its config dataclass, stored in files under `name` (None: no section)
     samplers: ClassVar[tuple[str, ...]]  # SamplerSpec kinds its network serves
     time_cond: ClassVar[str] = "step"  # how the network sees time (rtidp.model.unet1d: step | per_position | step_stop)
+    output: ClassVar[str] = "eps"  # what the network predicts: eps (DDPM noise; CP's F) | velocity (flow matching)
     description: ClassVar[str] = ""
 
     def default_spec(self, cfg: "PolicyConfig") -> "SamplerSpec":
@@ -41,6 +42,9 @@ class PolicyKind:
         if spec.kind not in self.samplers:
             raise ValueError(f"sampler {spec.kind!r} does not run {self.name.upper()} policies; they run: "
                              f"{', '.join(self.samplers)}")
+        if spec.solver is not None and self.output != "velocity":
+            raise ValueError(f"solver {spec.solver!r} integrates a flow policy's ODE; {self.name.upper()} policies "
+                             "take step_kind / first_kind")
 
     def check_n_action_steps(self, n_action_steps: int, cfg: "PolicyConfig") -> None:
         """Refuse an action count per prediction the kind's sampling cannot run (any, unless overridden)."""

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 from rtidp.sampling import bid, consistency, falcon, rtc, streaming
 from rtidp.sampling.full import KINDS as COLD_KINDS, FullSampler
 from rtidp.sampling.noise import Schedule
-from rtidp.sampling.names import EXECUTE, GUESS_MODES, PRESET_NAMES, STEP_KINDS, TAILS
+from rtidp.sampling.names import EXECUTE, FLOW_SOLVERS, GUESS_MODES, PRESET_NAMES, STEP_KINDS, TAILS
 from rtidp.sampling.rti import WarmStart
 from rtidp.validate import finite_nonneg, is_int, positive_int, positive_number
 
@@ -29,7 +29,8 @@ if TYPE_CHECKING:
     from rtidp.config import DiscreteConfig, PolicyConfig
     from rtidp.sampling.base import WarmSampler
 
-KINDS = (*COLD_KINDS, "rti", streaming.SAMPLER, consistency.SAMPLER, rtc.SAMPLER, bid.SAMPLER, falcon.SAMPLER)
+KINDS = (*COLD_KINDS, "rti", streaming.SAMPLER, consistency.SAMPLER, rtc.SAMPLER, bid.SAMPLER, falcon.SAMPLER,
+         *FLOW_SOLVERS)
 STUDY_CLIP_FACTOR = 10.0
 """RTI-clip's factor where a policy declares none: what the robomimic study measured (results/rti_study)."""
 
@@ -42,7 +43,7 @@ RTI_FIELDS = ("rti_steps", "guess", "step_kind", "first_kind", "clip_factor", "t
 PEER_FIELDS = {"guidance": rtc.SAMPLER, "samples": bid.SAMPLER, "decay": bid.SAMPLER, "threshold": falcon.SAMPLER,
                "partial": falcon.SAMPLER}
 """The fields only one peer sampler reads (RTC, BID, Falcon), and which."""
-LATER_FIELDS = ("delay", *PEER_FIELDS)  # fields to_dict records only when set
+LATER_FIELDS = ("delay", *PEER_FIELDS, "solver")  # fields to_dict records only when set
 PEER_DEFAULTS: dict[str, dict[str, Any]] = {rtc.SAMPLER: {"guidance": rtc.MAX_GUIDANCE},
                                             bid.SAMPLER: {"samples": bid.SAMPLES, "decay": bid.DECAY},
                                             falcon.SAMPLER: {"threshold": falcon.THRESHOLD}}
@@ -62,6 +63,10 @@ class SamplerSpec:
     adaptive RTI (see WarmStart); `ensemble`: temporal ensembling of the executed action (decay per step of age,
     see RTIController); `refresh`: every refresh-th prediction is a full denoise again; `execute`: actions per
     prediction unless told ('one': fully closed loop; 'chunk': the policy's own n_action_steps).
+    euler / midpoint: a flow policy's cold ODE samplers over `num_inference_steps` (None: the policy's own, else
+    num_train_timesteps). On a flow policy an rti spec is RTI-flow (rtidp.sampling.flow): `rti_steps` are grid times
+    k / num_train_timesteps (k0 = num_train_timesteps: tau at pure noise), `solver` its ODE solver (None: euler) for
+    the first and the warm predictions; step_kind and first_kind (DP's schedulers) stay at their defaults there.
     rtc / bid / falcon (the peers, DDIM over `num_inference_steps`; rtidp.sampling.rtc, .bid, .falcon): `guidance`,
     RTC's guidance weight clip (inf: none); `samples` and `decay`, BID's N and coherence decay; `threshold` and
     `partial`, Falcon's consistency threshold and the DDIM steps of a reused chunk.
@@ -88,6 +93,7 @@ class SamplerSpec:
     decay: float | None = None
     threshold: float | None = None
     partial: int | None = None
+    solver: str | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -97,6 +103,9 @@ class SamplerSpec:
         if self.delay is not None and (not is_int(self.delay) or self.delay < 0):
             raise ValueError(f"delay must be a non-negative integer (control steps), got {self.delay!r}")
         self._check_peer()
+        if self.solver is not None and (self.kind != "rti" or self.solver not in FLOW_SOLVERS):
+            raise ValueError(f"solver (one of {FLOW_SOLVERS}) applies to a flow policy's rti sampler only, got "
+                             f"{self.solver!r} on {self.kind!r}")
         if self.kind != "rti":
             given = [f for f in RTI_FIELDS if getattr(self, f) is not None]
             if given:
@@ -192,6 +201,8 @@ class SamplerSpec:
                 extra += f",refresh{self.refresh}"
             if self.execute != "one":
                 extra += f",{self.execute}"
+            if self.solver is not None:
+                extra += f",{self.solver}"
             if self.delay:
                 extra += f"@delay{self.delay}"
             return f"rti[{','.join(map(str, self.rti_steps))}]-{self.guess}{kind}{extra}"  # type: ignore[arg-type]

@@ -21,8 +21,9 @@ from rtidp.validate import is_int
 
 METHOD_KEYS = (*(f for f in RTI_FIELDS if f != "rti_steps"), "num_inference_steps")
 """The SamplerSpec fields a file's "sampler" holds beside the list."""
-OPTIONAL_KEYS = ("delay",)
-"""Fields a file's "sampler" may also hold, written only when set (the simulated inference delay)."""
+OPTIONAL_KEYS = ("delay", "solver")
+"""Fields a file's "sampler" may also hold, written only when set (the simulated inference delay, a flow policy's
+ODE solver)."""
 LEGACY = {"guess": "raw", "execute": "one"}  # what a file without "sampler" was tuned and evaluated with
 
 

@@ -1,0 +1,238 @@
+"""Flow-matching policies (rtidp.kinds.flow) and RTI-flow (rtidp.sampling.flow) on tiny models."""
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from conftest import synthetic_dataset, tiny_config, tiny_policy
+from rtidp.config import DiscreteConfig, PolicyConfig
+from rtidp.control.controller import RTIController
+from rtidp.kinds.flow import FlowConfig, FlowObjective
+from rtidp.model.checkpoint import read_file, save_policy
+from rtidp.sampling.factory import SamplerSpec
+from rtidp.sampling.flow import FlowSampler, FlowWarm, integrate, interpolate
+from rtidp.train.loop import Trainer
+
+
+def flow_config(**train) -> PolicyConfig:
+    return dataclasses.replace(tiny_config(**train), method="flow", section=None)
+
+
+def flow_policy(discrete=()):
+    cfg = flow_config()
+    if discrete:
+        cfg = dataclasses.replace(cfg, discrete=DiscreteConfig(tuple(discrete)))
+    return tiny_policy(cfg).eval()
+
+
+def _inputs(policy, batch=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    cond = torch.rand((batch, policy.global_cond_dim), generator=g) * 2 - 1
+    prev = torch.rand((batch, policy.horizon, policy.sample_dim), generator=g) * 2 - 1
+    return cond, prev
+
+
+@pytest.mark.parametrize("solver", ["euler", "midpoint"])
+def test_rti_flow_at_pure_noise_equals_the_cold_sampler_bit_for_bit(solver):
+    policy = flow_policy()
+    cond, prev = _inputs(policy)
+    cold = FlowSampler(100, 10, solver)
+    warm = FlowWarm(100, range(100, -1, -10), "renoise", solver)
+    assert warm.tau == 1.0 and warm.nfe == cold.nfe == (10 if solver == "euler" else 20)
+    want = cold.sample(policy.eps, cond, tuple(prev.shape), torch.Generator().manual_seed(5))
+    got, nfe = warm.run(policy.eps, prev, 3, cond, torch.Generator().manual_seed(5))
+    assert torch.equal(got, want) and nfe.tolist() == [float(cold.nfe)] * 3
+    # below the top the guess matters: another previous chunk gives another chunk
+    near = FlowWarm(100, range(90, -1, -10), "renoise", solver)
+    a = near.run(policy.eps, prev, 3, cond, torch.Generator().manual_seed(5))[0]
+    b = near.run(policy.eps, prev + 0.5, 3, cond, torch.Generator().manual_seed(5))[0]
+    assert not torch.equal(a, b)
+
+
+def test_euler_and_midpoint_follow_a_known_velocity_field():
+    """dx/dt = x (a network returning its sample): Euler from t=1 to 0 multiplies by (1 - 1/K)^K, midpoint by
+    (1 - h + h^2/2)^K with h = 1/K; both approach exp(-1)."""
+    x = torch.ones(1, 4, 2)
+    field = lambda s, t, c: s  # noqa: E731
+    cold = FlowSampler(100, 4, "euler")
+    assert torch.allclose(integrate(field, x, None, cold.times, "euler", 100), x * 0.75**4)
+    mid = integrate(field, x, None, cold.times, "midpoint", 100)
+    assert torch.allclose(mid, x * (1 - 0.25 + 0.25**2 / 2) ** 4)
+    assert abs(float(mid[0, 0, 0]) - torch.exp(torch.tensor(-1.0)).item()) < abs(0.75**4 - torch.exp(torch.tensor(-1.0)).item())
+
+
+def test_rti_flow_guess_is_the_shifted_chunk_on_the_path():
+    g = torch.Generator().manual_seed(0)
+    prev = torch.randn(2, 16, 2, generator=g)
+    warm = FlowWarm(100, (30, 15, 0), "renoise")
+    base = warm.base(prev, 2)
+    assert torch.equal(base[:, :14], prev[:, 2:]) and torch.equal(base[:, 14:], prev[:, -1:].expand(-1, 2, -1))
+    z = torch.randn(base.shape, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(warm.noised(base, torch.Generator().manual_seed(1)), 0.3 * z + 0.7 * base)
+    assert torch.equal(FlowWarm(100, (30, 0), "raw").noised(base, g), base)
+    clipped = FlowWarm(100, (30, 0), discrete_dims=(1,), clip_factor=10.0).base(prev, 0)
+    assert torch.equal(clipped[..., 1].abs(), torch.full((2, 16), 0.1)) and torch.equal(clipped[..., 0], prev[..., 0])
+    for bad in ((30,), (30, 15, 2), (101, 0), (0, 30)):
+        with pytest.raises(ValueError, match="RTI-flow steps"):
+            FlowWarm(100, bad)
+
+
+def test_flow_kind_resolves_rti_to_the_flow_warm_start_and_refuses_dp_fields():
+    policy = flow_policy(discrete=(1,))
+    ctl = RTIController.from_policy(policy, None, seed=0, backend="eager")
+    assert ctl.spec == SamplerSpec.default().for_policy(policy.cfg) and ctl.spec.clip_factor == 10.0
+    assert isinstance(ctl.warm, FlowWarm) and ctl.warm.steps == [30, 15, 7, 3, 0] and ctl.warm.nfe == 4
+    assert isinstance(ctl.full, FlowSampler) and ctl.full.nfe == 100  # the tiny config names no K: the whole grid
+    mid = RTIController.from_policy(policy, SamplerSpec("rti", num_inference_steps=5, solver="midpoint"), backend="eager")
+    assert mid.warm.nfe == 8 and mid.full.nfe == 10 and mid.spec.label.endswith(",midpoint")
+    cold = RTIController.from_policy(policy, SamplerSpec("euler", 5), backend="eager")
+    assert cold.warm is None and cold.full.name == "euler-5"
+    with pytest.raises(ValueError, match="solver"):
+        RTIController.from_policy(policy, SamplerSpec("rti", step_kind="ddim"), backend="eager")
+    with pytest.raises(ValueError, match="does not run FLOW"):
+        RTIController.from_policy(policy, SamplerSpec("ddpm"), backend="eager")
+    with pytest.raises(ValueError, match="integrates a flow policy"):
+        RTIController.from_policy(tiny_policy(), SamplerSpec("rti", solver="euler"), backend="eager")
+    with pytest.raises(ValueError, match="does not run DP"):
+        RTIController.from_policy(tiny_policy(), SamplerSpec("euler"), backend="eager")
+    with pytest.raises(ValueError, match="applies to a flow policy's rti sampler only"):
+        SamplerSpec("euler", solver="midpoint")
+
+
+def test_flow_controller_warm_starts_resets_per_env_and_snaps_discrete_dims():
+    policy = flow_policy(discrete=(1,))
+    obs = torch.rand(3, 20) * 512
+    ctl = RTIController.from_policy(policy, SamplerSpec("rti", num_inference_steps=4, execute="one"), seed=0,
+                                    backend="eager")
+    ctl.select_action(obs)
+    assert ctl.last_nfe == 4.0  # the episode's first chunk: Euler-4 from noise
+    a = ctl.select_action(obs)
+    assert ctl.last_nfe_each.tolist() == [4.0] * 3 and set(a[:, 1].abs().tolist()) == {1.0}
+    ctl.reset(torch.tensor([False, True, False]))
+    ctl.select_action(obs)
+    assert ctl.last_nfe_each.tolist() == [4.0, 4.0, 4.0]
+    assert ctl.n_warm.tolist() == [2, 0, 2]  # the reset env predicted cold, the others warm
+
+
+def test_flow_objective_is_velocity_matching_on_the_path():
+    policy = flow_policy()
+    obj = FlowObjective(policy)
+    obs, act = torch.rand(4, 16, 20) * 512, torch.rand(4, 16, 2) * 512
+    seen = {}
+
+    def model(x, t, cond):
+        seen.update(x=x, t=t)
+        return torch.zeros_like(x)
+
+    policy.model.forward = model
+    loss = obj(obs, act, torch.Generator().manual_seed(3))
+    g = torch.Generator().manual_seed(3)
+    x0 = policy.to_model_space(act)
+    noise = torch.randn(x0.shape, generator=g)
+    t = FlowConfig().times(4, g)
+    assert torch.allclose(seen["t"], 100 * t) and torch.allclose(seen["x"], interpolate(x0, noise, t))
+    assert torch.allclose(loss, ((noise - x0) ** 2).mean())
+
+
+def test_training_times_uniform_and_pi0_beta():
+    g = torch.Generator().manual_seed(0)
+    u = FlowConfig().times(20000, g)
+    b = FlowConfig(time_sampling="beta").times(20000, g)
+    assert float(u.min()) >= 0.001 and float(b.max()) <= 1.0
+    assert abs(float(u.mean()) - 0.5) < 0.01 and abs(float(b.mean()) - (0.001 + 0.999 * 0.6)) < 0.01  # Beta(1.5,1): 3/5
+    with pytest.raises(ValueError, match="flow.time_sampling"):
+        FlowConfig(time_sampling="logit")
+
+
+def test_flow_training_lowers_loss_and_resumes_exactly(tmp_path):
+    data = synthetic_dataset()
+    cfg = flow_config(max_steps=60)
+    cfg.train.lr = 3e-3
+    tr = Trainer(cfg, tmp_path / "l", data=data)
+    obs, act = tr.data.batch(tr.data.train_windows, torch.arange(16))
+
+    def fixed_loss():
+        with torch.no_grad():
+            return tr.loss(obs, act, generator=torch.Generator().manual_seed(1)).item()
+
+    before = fixed_loss()
+    for _ in range(60):
+        tr.train_step()
+    assert fixed_loss() < 0.7 * before
+
+    a = Trainer(flow_config(), tmp_path / "a", data=data)
+    a.run(max_steps=20, progress=False)
+    b = Trainer(flow_config(), tmp_path / "b", data=data)
+    b.run(max_steps=10, progress=False)
+    c = Trainer(flow_config(), tmp_path / "c", data=data)
+    c.load(tmp_path / "b" / "latest.safetensors")
+    c.run(max_steps=20, progress=False)
+    for (k, va), vc in zip(a.policy.model.state_dict().items(), c.policy.model.state_dict().values()):
+        assert torch.equal(va, vc), k
+    assert [e["loss"] for e in a.log] == [e["loss"] for e in c.log]
+
+
+def test_kill_minus_9_during_flow_training_then_resume_is_exact(tmp_path, pusht_zarr):
+    """A real `rtidp train` of a flow config killed with SIGKILL, resumed, ends bit-identical to an uninterrupted run
+    (tests/test_bad_inputs.py's DP test, for the flow objective)."""
+    d = flow_config().to_dict()
+    d["train"].update(max_steps=400, checkpoint_every=5, snapshot_every=0, val_every=5, batch_size=8)
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps(d))
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+    def train(out, *extra):
+        return [sys.executable, "-m", "rtidp.cli", "train", "--config", str(cfg), "--out", str(out), *map(str, extra)]
+
+    subprocess.run(train(tmp_path / "a", "--max-steps", 30), check=True, capture_output=True, env=env, timeout=300)
+    b = tmp_path / "b"
+    p = subprocess.Popen(train(b), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    t0 = time.perf_counter()
+    while not (b / "latest.safetensors").exists() and time.perf_counter() - t0 < 240 and p.poll() is None:
+        time.sleep(0.05)
+    p.send_signal(signal.SIGKILL)
+    p.wait(timeout=30)
+    step = read_file(b / "latest.safetensors")[1]["step"]
+    assert 5 <= step < 30
+    subprocess.run(train(b, "--resume", b / "latest.safetensors", "--max-steps", 30), check=True, capture_output=True,
+                   env=env, timeout=300)
+    ta, meta = read_file(tmp_path / "a" / "policy.safetensors")
+    tb, _ = read_file(b / "policy.safetensors")
+    assert meta["config"]["method"] == "flow" and "flow" in meta["config"]
+    assert ta.keys() == tb.keys() and all(torch.equal(ta[k], tb[k]) for k in ta)
+
+
+def test_compiled_flow_warm_step_equals_eager():
+    from rtidp.deploy.compiled import CompiledWarm, fast_samplers
+
+    policy = flow_policy(discrete=(1,))
+    cond, prev = _inputs(policy)
+    for spec in (SamplerSpec("rti"), SamplerSpec("rti", rti_steps=(40, 20, 0), guess="raw", solver="midpoint",
+                                                 tail="extrapolate")):
+        fast = fast_samplers(policy, spec.for_policy(policy.cfg), "graph")
+        assert isinstance(fast.warm, CompiledWarm) and fast.backend_used == "graph" and fast.note is None
+        n = torch.tensor([1, 2, 0])
+        eager = fast.warm.warm.run(policy.eps, prev, n, cond, torch.Generator().manual_seed(2))[0]
+        graph = fast.warm.run(fast.eps, prev, n, cond, torch.Generator().manual_seed(2))[0]
+        assert (graph - eager).abs().max() <= 1e-5 and fast.warm.max_abs_diff[3] <= 1e-5
+
+
+def test_cli_eval_of_a_flow_checkpoint_runs_rti_flow_by_default(tmp_path):
+    from rtidp.cli import main
+
+    ckpt = tmp_path / "flow.safetensors"
+    save_policy(ckpt, flow_policy())
+    out = tmp_path / "r.json"
+    rc = main(["eval", "--checkpoint", str(ckpt), "--sampler", "rti", "--num-inference-steps", "3", "--episodes", "1",
+               "--max-steps", "24", "--workers", "1", "--json", str(out)])
+    assert rc == 0
+    r = json.loads(out.read_text())
+    # 3 predictions of 8 actions: Euler-3 from noise (warm-up), then two RTI-flow warm starts of 4 Euler steps
+    assert r["rti_steps"] == [30, 15, 7, 3, 0] and r["guess"] == "renoise" and r["nfe_per_prediction"] == 4.0
