@@ -12,14 +12,14 @@ python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 # torch first and pinned: a bare `torch` requirement could pull a multi-GB CUDA build.
 echo "setup: torch 2.13.0 (CPU build; about 1 minute on a fresh .venv)"
 python -m pip install -q "torch==2.13.0" 2>&1 | grep -v "^WARNING: Location" || true
-echo "setup: rtidp and its extras (test, fast = onnxruntime, robosuite = robosuite + mujoco; 1-2 minutes fresh)"
-python -m pip install -q -e ".[test,fast,robosuite]" 2>&1 | grep -v "^WARNING: Location" || true
+echo "setup: rtidp and its extras (test, fast = onnxruntime, robosuite = robosuite + mujoco, blockpush = pybullet; 1-2 minutes fresh)"
+python -m pip install -q -e ".[test,fast,robosuite,blockpush]" 2>&1 | grep -v "^WARNING: Location" || true
 # openpi's websocket client, which the serve tests drive unmodified: without its dependencies (dm-tree and pillow are
 # for its image tools; websockets, msgpack and numpy come with rtidp)
 echo "setup: openpi-client (the serve tests' reference client, --no-deps)"
 python -m pip install -q --no-deps "openpi-client==0.1.2" 2>&1 | grep -v "^WARNING: Location" || true
 # robosuite logs warnings about optional parts on import; they are noise here, an import failure is not
-if ! err=$(python -c "import torch, rtidp, robosuite, openpi_client.websocket_client_policy; assert torch.__version__.startswith('2.13.0'), torch.__version__" 2>&1); then
+if ! err=$(python -c "import torch, rtidp, robosuite, pybullet, openpi_client.websocket_client_policy; assert torch.__version__.startswith('2.13.0'), torch.__version__" 2>&1); then
   echo "$err" >&2
   exit 1
 fi

@@ -86,7 +86,6 @@ class BlockPushEnv(gym.Env):
         self.render_size = render_size
         self.sim = BulletClient(connection_mode=self.p.DIRECT)
         self._build()
-        self._saved = self.sim.saveState()
         self.action_space = spaces.Box(-MAX_ACTION, MAX_ACTION, shape=(2,), dtype=np.float32)
         self.observation_space = spaces.Box(-5.0, 5.0, shape=(BLOCKPUSH_OBS_DIM,), dtype=np.float32)
         self._target = np.array(EFFECTOR_START)
@@ -139,7 +138,8 @@ class BlockPushEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         rng = self.np_random
-        self.sim.restoreState(self._saved)
+        self.sim.resetSimulation()  # a fresh world: nothing of an earlier episode (contacts, solver state) carries over
+        self._build()
         b0 = np.array(BLOCK_CENTRE) + rng.uniform(-1, 1, 2) * BLOCK_SHIFT
         while True:
             b1 = np.array(BLOCK_CENTRE) + rng.uniform(-1, 1, 2) * BLOCK_SHIFT
@@ -152,8 +152,6 @@ class BlockPushEnv(gym.Env):
             xy = np.array([BLOCK_CENTRE[0] + dx, TARGET_Y]) + rng.uniform(-1, 1, 2) * TARGET_SHIFT
             self._place(body, xy, 0.0002, math.pi + float(rng.uniform(-TARGET_YAW_SHIFT, TARGET_YAW_SHIFT)))
         self._target = np.array(EFFECTOR_START)
-        self.sim.resetBasePositionAndOrientation(self.effector, [*EFFECTOR_START, self._z], [0, 0, 0, 1])
-        self.sim.changeConstraint(self.hold, [*EFFECTOR_START, self._z], maxForce=EFFECTOR_FORCE)
         for _ in range(10):  # settle the blocks on the table
             self.sim.stepSimulation()
         self._steps = 0

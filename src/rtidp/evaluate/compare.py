@@ -257,14 +257,16 @@ def format_markdown(results: list[dict[str, Any]], header: str = "") -> str:
     with_policy = len({r.get("checkpoint") for r in results}) > 1
     with_encoder = any(r["latency"].get("encoder") for r in results)  # an image policy: its encoder's share
     with_push = any(r["score"].get("disturbance") for r in results)  # rollouts with a disturbance: its outcome
+    with_task = any(r["score"].get("task_metrics") for r in results)  # the env's own figures (BlockPush: p1, p2, modes)
     lines = [header] if header else []
     lines += [
         "| sampler |" + (" policy |" if with_policy else "")
         + " actions/pred | score (mean ± std) | success | NFE/pred (steady) | NFE/action | NFE distribution (all predictions) "
         "| pred ms median | pred ms p90 |" + (" of which encoder ms (share) |" if with_encoder else "") + " speed-up vs DP |"
-        + (" pushed: success after, steps to recover (median) |" if with_push else ""),
+        + (" pushed: success after, steps to recover (median) |" if with_push else "")
+        + (" p1 | p2 | mode switches / episode (episodes with one) |" if with_task else ""),
         "|---|" + ("---|" if with_policy else "") + "---:|---:|---:|---:|---:|---|---:|---:|" + ("---:|" if with_encoder else "")
-        + "---:|" + ("---|" if with_push else ""),
+        + "---:|" + ("---|" if with_push else "") + ("---:|---:|---:|" if with_task else ""),
     ]
     for r in results:
         s, lat = r["score"], r["latency"]
@@ -280,8 +282,16 @@ def format_markdown(results: list[dict[str, Any]], header: str = "") -> str:
             + (f" {lat['encode_ms_median']:.2f} ({lat['encoder_share']:.0%}) |" if with_encoder else "")
             + f" {'-' if r['speedup_vs_dp'] is None else format(r['speedup_vs_dp'], '.1f') + 'x'} |"
             + (f" {_pushed(s.get('disturbance'))} |" if with_push else "")
+            + (f" {_task_cells(s.get('task_metrics'))} |" if with_task else "")
         )
     return "\n".join(lines) + "\n"
+
+
+def _task_cells(m: dict[str, Any] | None) -> str:
+    """'0.54 | 0.24 | 0.31 (22%)' — p1, p2 and the mean mode switches per episode (share of episodes with one)."""
+    if not m:
+        return "- | - | -"
+    return f"{m['p1']:.2f} | {m['p2']:.2f} | {m['mode_switches']:.2f} ({m['switched']:.0%})"
 
 
 def _pushed(d: dict[str, Any] | None) -> str:

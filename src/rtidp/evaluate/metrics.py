@@ -1,4 +1,5 @@
-"""Turn raw rollout results into the figures we report: score, success, latency, NFE."""
+"""Turn raw rollout results into the figures we report: score, success, latency, NFE, and an env's own figures
+(BlockPush's p1, p2 and mode switches)."""
 
 from __future__ import annotations
 
@@ -59,9 +60,11 @@ def summarise(cfg: "EvalConfig", results: list[EpisodeGroup], discrete_strategy:
         "threads_per_worker": cfg.threads(),
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
         "torch": torch.__version__,
-        "episodes": [{k: v for k, v in e.__dict__.items() if cfg.disturb is not None or k not in PUSH_KEYS}
+        "episodes": [{k: v for k, v in e.__dict__.items()
+                      if (cfg.disturb is not None or k not in PUSH_KEYS) and (k != "metrics" or v is not None)}
                      for e in episodes],
         "disturbance": disturbance(cfg, episodes),
+        "task_metrics": task_metrics(episodes),
         "nfe_histogram": {str(k): hist[k] for k in sorted(hist)},
         "backend": cfg.backend,
         "backend_used": ",".join(sorted({r.backend_used for r in results if r.backend_used})) or None,
@@ -81,6 +84,29 @@ def disturbance(cfg: "EvalConfig", episodes: list[EpisodeResult]) -> dict[str, A
             "success_after": float(np.mean([e.recovered_in is not None for e in met])) if met else None,
             "recover_steps_median": float(np.median(rec)) if rec else None,
             "recover_steps_p90": float(np.percentile(rec, 90)) if rec else None}
+
+
+def task_metrics(episodes: list[EpisodeResult]) -> dict[str, float] | None:
+    """The episode mean of each figure the env reports for its episodes (BlockPush: p1 and p2, the shares of
+    episodes with one block and with both in a target, and mode_switches, the mean switches per episode, plus
+    switched, the share of episodes with at least one); None when the env reports none."""
+    reported = [e.metrics for e in episodes if e.metrics]
+    if not reported:
+        return None
+    if len(reported) != len(episodes):
+        raise ValueError(f"{len(reported)} of {len(episodes)} episodes report task metrics; expected all or none")
+    out = {k: float(np.mean([m[k] for m in reported])) for k in sorted(reported[0])}
+    if "mode_switches" in out:
+        out["switched"] = float(np.mean([m["mode_switches"] > 0 for m in reported]))
+    return out
+
+
+def task_metrics_text(m: dict[str, float]) -> str:
+    """'p1 0.54, p2 0.24, mode switches 0.31/episode (in 22% of episodes)'."""
+    parts = [f"{k} {v:.2f}" for k, v in m.items() if k not in ("mode_switches", "switched")]
+    if "mode_switches" in m:
+        parts.append(f"mode switches {m['mode_switches']:.2f}/episode (in {m.get('switched', 0):.0%} of episodes)")
+    return ", ".join(parts)
 
 
 def nfe_histogram_text(hist: dict[str, int]) -> str:
@@ -113,6 +139,8 @@ def format_summary(summary: EvalSummary) -> str:
             else "-",
         ),
     ]
+    if s.get("task_metrics"):
+        rows.append(("task figures", task_metrics_text(s["task_metrics"])))
     if (d := s.get("disturbance")) is not None:
         after = "-" if d["success_after"] is None else f"{d['success_after']:.2f}"
         steps = "-" if d["recover_steps_median"] is None else f"{d['recover_steps_median']:.0f}"

@@ -15,6 +15,8 @@ class EpisodeResult:
     steps: int
     disturbed_at: int | None = None  # the env step after which the block was pushed (None: no disturbance)
     recovered_in: int | None = None  # steps from the push to success (None: no success after a push)
+    metrics: dict[str, float] | None = None  # the env's own figures of the episode, its last info["episode_metrics"]
+    # (BlockPush: p1, p2, mode_switches); None where the env has none
 
 
 @dataclass
@@ -65,6 +67,7 @@ class EvalSummary:
     backend_used: str | None = None  # what ran (differs where the asked one fell back; rtidp.deploy.compiled)
     backend_note: str | None = None  # auto: the timings that chose backend_used (rtidp.deploy.auto.Choice.note)
     disturbance: dict[str, Any] | None = None  # the push's settings and what followed (rtidp.evaluate.metrics.disturbance)
+    task_metrics: dict[str, float] | None = None  # episode means of the env's own figures (rtidp.evaluate.metrics.task_metrics)
 
     @property
     def mean_steps(self) -> float:

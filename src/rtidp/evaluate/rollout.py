@@ -30,7 +30,7 @@ from rtidp.evaluate.results import EpisodeGroup, EpisodeResult, EvalSummary
 from rtidp.interop import load_policy_any
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.sampling.factory import SamplerSpec
-from rtidp.tasks import PUSHT, PUSHT_TASKS, START_STATES
+from rtidp.tasks import BLOCKPUSH, PUSHT, PUSHT_TASKS, START_STATES
 from rtidp.validate import limited_int, nonneg_int, positive_int
 
 
@@ -120,6 +120,7 @@ def run_group(policy: DiffusionPolicy, controller: RTIController, seeds: list[in
     scores, steps = np.zeros(n), np.zeros(n, dtype=int)
     pushed: list[int | None] = [None] * n  # the step after which each env's block was pushed
     recovered: list[int | None] = [None] * n  # the steps from the push to success
+    metrics: list[dict[str, float] | None] = [None] * n  # the env's own figures, from its last info
     rngs = [cfg.disturb.rng(s) for s in seeds] if cfg.disturb is not None else []
     done = np.zeros(n, dtype=bool)
     latencies, nfes = [], []
@@ -148,6 +149,7 @@ def run_group(policy: DiffusionPolicy, controller: RTIController, seeds: list[in
             if terminated and pushed[i] is not None:
                 recovered[i] = int(steps[i]) - pushed[i]
             obs[i] = o
+            metrics[i] = info.get("episode_metrics")
             if observer is not None:
                 observer.step(i, action[i], o, float(reward))
             scores[i] = max(scores[i], float(reward))
@@ -160,7 +162,8 @@ def run_group(policy: DiffusionPolicy, controller: RTIController, seeds: list[in
         if observer is not None:
             observer.finish(i, env)
         env.close()
-    episodes = [EpisodeResult(s, float(scores[i]), bool(scores[i] >= 1.0), int(steps[i]), pushed[i], recovered[i])
+    episodes = [EpisodeResult(s, float(scores[i]), bool(scores[i] >= 1.0), int(steps[i]), pushed[i], recovered[i],
+                              metrics[i])
                 for i, s in enumerate(seeds)]
     return EpisodeGroup(episodes, latencies, nfes, n, nfe_counts, getattr(controller, "backend_used", None))
 
@@ -233,8 +236,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True, on_done: Callable[[int], No
         cfg = dataclasses.replace(cfg, n_action_steps=cfg.sampler.default_n_action_steps(policy.cfg.data.n_action_steps))
     if cfg.disturb is not None and policy.cfg.task != PUSHT:
         raise ValueError(f"--disturb moves Push-T's block (state observations); {policy.cfg.task} has none")
-    if cfg.video_dir and policy.cfg.task not in PUSHT_TASKS:
-        raise ValueError(f"videos are only recorded for Push-T; {policy.cfg.task} runs without a renderer")
+    if cfg.video_dir and policy.cfg.task not in (*PUSHT_TASKS, BLOCKPUSH):
+        raise ValueError(f"videos are only recorded for Push-T and BlockPush; {policy.cfg.task} runs without a renderer")
     seeds = cfg.seeds()
     groups = (seeds[i : i + cfg.batch] for i in range(0, len(seeds), cfg.batch))  # made as the workers take them
     n_groups = -(-len(seeds) // cfg.batch)
