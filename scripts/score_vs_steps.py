@@ -10,7 +10,8 @@ import argparse
 import json
 from pathlib import Path
 
-from rtidp.evaluate.rollout import EvalConfig, evaluate, group_per_worker
+from rtidp.evaluate.rollout import EvalConfig, group_per_worker
+from rtidp.evaluate.sweep import evaluate
 from rtidp.sampling.factory import SamplerSpec
 
 

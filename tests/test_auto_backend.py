@@ -85,7 +85,8 @@ def test_auto_in_a_controller_and_named_backends_win(cache, monkeypatch):
 
 
 def test_scores_with_auto_equal_those_of_the_backend_it_chose(cache, tmp_path):
-    from rtidp.evaluate.rollout import EvalConfig, evaluate
+    from rtidp.evaluate.rollout import EvalConfig
+    from rtidp.evaluate.sweep import evaluate
     from rtidp.model.checkpoint import save_policy
 
     ckpt = tmp_path / "p.safetensors"

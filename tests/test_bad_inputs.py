@@ -10,7 +10,6 @@ from dataclasses import replace
 
 import hashlib
 import json
-import multiprocessing as mp
 import os
 import signal
 import subprocess
@@ -27,7 +26,8 @@ from rtidp.cli import main
 from rtidp.config import ConfigError, PolicyConfig
 from rtidp.data.replay import DatasetError, ReplayBuffer
 from rtidp.evaluate.compare import format_markdown
-from rtidp.evaluate.rollout import EvalConfig, _init_worker, _work
+from rtidp.evaluate.executors import LocalExecutor, Task
+from rtidp.evaluate.rollout import EvalConfig
 from rtidp.model.checkpoint import CheckpointError, atomic_save, load_policy, read_file, save_policy
 from rtidp.sampling.factory import SamplerSpec
 from rtidp.train.loop import Trainer
@@ -88,16 +88,15 @@ def test_hangs_are_gone(tiny_ckpt):
         assert p.returncode == 2 and "error:" in p.stderr and "Traceback" not in p.stderr, p.stderr[-500:]
 
 
-def test_worker_pool_ends_with_the_initialiser_error(tmp_path):
+def test_worker_pool_ends_with_the_load_error(tmp_path):
+    """A policy that fails to load in a worker ends the run with its error (in this process and in a pool)."""
     cfg = EvalConfig(checkpoint=str(tmp_path / "gone.safetensors"), n_episodes=2, workers=2, batch=1)
-    _init_worker(cfg)
+    tasks = [Task(0, (1,)), Task(0, (2,))]
     with pytest.raises(CheckpointError, match="not found"):
-        _work([1])
-    ctx = mp.get_context("spawn")
+        list(LocalExecutor(1).run([cfg], tasks))
     t0 = time.perf_counter()
-    with ctx.Pool(2, initializer=_init_worker, initargs=(cfg,)) as pool:
-        with pytest.raises(CheckpointError, match="not found"):
-            list(pool.imap_unordered(_work, [[1], [2]]))
+    with pytest.raises(CheckpointError, match="not found"):
+        list(LocalExecutor(2).run([cfg], tasks))
     assert time.perf_counter() - t0 < 60
 
 

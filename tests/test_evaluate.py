@@ -6,7 +6,8 @@ import torch
 
 from conftest import tiny_policy
 from rtidp.cli import main
-from rtidp.evaluate.rollout import EvalConfig, evaluate
+from rtidp.evaluate.rollout import EvalConfig
+from rtidp.evaluate.sweep import evaluate
 from rtidp.model.checkpoint import save_policy
 from rtidp.sampling.factory import SamplerSpec
 

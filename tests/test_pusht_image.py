@@ -166,7 +166,8 @@ def test_image_config_checks_the_observation_width():
 def test_image_policy_closed_loop_in_the_simulator(tmp_path, one_thread):
     """rtidp eval's path: the flat image env, the controller's history and RTI warm steps with the encoder once
     per prediction (its conditioning reused by every warm step)."""
-    from rtidp.evaluate.rollout import EvalConfig, evaluate
+    from rtidp.evaluate.rollout import EvalConfig
+    from rtidp.evaluate.sweep import evaluate
     from rtidp.model.checkpoint import save_policy
     from rtidp.model.policy import DiffusionPolicy
     from rtidp.sampling.factory import SamplerSpec

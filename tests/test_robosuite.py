@@ -76,7 +76,8 @@ def test_collect_writes_a_readable_file(tmp_path):
 
 
 def test_one_episode_lift_evaluation_end_to_end(tmp_path, one_thread):
-    from rtidp.evaluate.rollout import EvalConfig, evaluate
+    from rtidp.evaluate.rollout import EvalConfig
+    from rtidp.evaluate.sweep import evaluate
     from rtidp.model.checkpoint import save_policy
     from rtidp.sampling.factory import SamplerSpec
 

@@ -251,3 +251,25 @@ def sampler_spec(args: argparse.Namespace, sampler: str | None = None) -> tuple[
     if preset is not None:
         return replace(PRESETS[preset](), **given), None
     return SamplerSpec("rti", **given), None
+
+
+# ----- executors -----
+def add_executor_args(p: argparse.ArgumentParser) -> None:
+    """--executor, --ray-address and --max-retries, alike for eval, compare and search-steps
+    (rtidp.evaluate.executors)."""
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="where the episode groups run: local, --workers processes on this machine; ray, a Ray cluster "
+                        "(pip install 'rtidp[ray]'), each group a task; per-episode results are the same")
+    p.add_argument("--ray-address", metavar="ADDRESS",
+                   help="ray: the cluster to join, HOST:PORT, ray://HOST:PORT or auto (the one this machine or "
+                        "$RAY_ADDRESS names) (default: a local Ray instance)")
+    p.add_argument("--max-retries", type=int, default=3,
+                   help="ray: runs again of a group whose worker process died (a kill, a lost node)")
+
+
+def executor(args: argparse.Namespace) -> Any:
+    """The executor the --executor flags name (Ray's presence checked here, before any work); --workers sets the
+    local pool and, with either executor, the episode groups' size where a command derives it from --workers."""
+    from rtidp.evaluate.executors import make_executor
+
+    return make_executor(args.executor, args.workers, args.ray_address, args.max_retries)

@@ -7,8 +7,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from rtidp.cli.args import (add_checkpoint_args, add_command, add_disturb_args, check_positive, checkpoint_arg,
-                            disturbance, missing)
+from rtidp.cli.args import (add_checkpoint_args, add_command, add_disturb_args, add_executor_args, check_positive,
+                            checkpoint_arg, disturbance, executor, missing)
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -36,6 +36,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     c.add_argument("--backend", default=DEFAULT_BACKEND, choices=CONTROLLER_BACKENDS,
                    help="how the network and warm steps run, for the rollouts and the latency columns")
     add_disturb_args(c)
+    add_executor_args(c)
+    c.add_argument("--cache", help="record of finished rows, so an interrupted comparison resumes without rolling them "
+                   "out again (default: runs/eval_cache/<task>.jsonl, shared with search-steps)")
+    c.add_argument("--no-cache", action="store_true", help="roll out every row again, record nothing")
     c.set_defaults(func=run)
     return c
 
@@ -52,10 +56,11 @@ def run(args: argparse.Namespace) -> int:
     ckpt = checkpoint_arg(args)
     EvalConfig(checkpoint=str(ckpt), n_episodes=args.episodes, seed_start=args.seed_start, workers=args.workers)  # validates
     check_positive(latency_calls=args.latency_calls)
+    runner = executor(args)
     if not ckpt.exists():
         return missing(ckpt)
     check_paths({"--checkpoint": ckpt, "--rows": args.rows, "--rti-steps-file": args.rti_steps_file,
-                 "--dataset": args.dataset}, folders={"--out": (args.out, OUTPUTS)})
+                 "--dataset": args.dataset}, {"--cache": args.cache}, folders={"--out": (args.out, OUTPUTS)})
     policy = load_policy_any(ckpt, args.trust_pickle)
     policy_cfg = policy.cfg
     if args.rows:
@@ -82,9 +87,20 @@ def run(args: argparse.Namespace) -> int:
 
     check_rows(rows, str(ckpt), args.trust_pickle, loaded={str(ckpt): policy})
     task = policy_cfg.task
-    results = compare(str(ckpt), rows, args.episodes, args.seed_start, args.workers, args.latency_calls,
-                      backend=args.backend, trust_pickle=args.trust_pickle, dataset=args.dataset,
-                      disturb=disturbance(args))
+    from rtidp.evaluate.cache import EvalCache
+    from rtidp.evaluate.search import default_cache_path
+
+    cache_path = None if args.no_cache else Path(args.cache or default_cache_path(task))
+    if cache_path is not None:
+        print(f"cache {cache_path}: finished rows are kept there and not rolled out again (--no-cache: run all)",
+              file=sys.stderr)
+    try:
+        results = compare(str(ckpt), rows, args.episodes, args.seed_start, args.workers, args.latency_calls,
+                          backend=args.backend, trust_pickle=args.trust_pickle, dataset=args.dataset,
+                          disturb=disturbance(args), executor=runner, cache=EvalCache(cache_path))
+    except KeyboardInterrupt:
+        raise KeyboardInterrupt(f"resume with the same command: finished rows are kept in {cache_path}" if cache_path
+                                else "nothing was kept (--no-cache): run the command again") from None
     starts = ", Diffusion Policy's starts" if task == PUSHT else ""
     header = (
         f"Task {task}, policy `{ckpt.name}`, {args.episodes} episodes (seeds {args.seed_start}.."

@@ -6,8 +6,8 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from rtidp.cli.args import (add_checkpoint_args, add_command, add_disturb_args, add_sampler_args, checkpoint_arg,
-                            disturbance, missing, sampler_spec, write_json)
+from rtidp.cli.args import (add_checkpoint_args, add_command, add_disturb_args, add_executor_args, add_sampler_args,
+                            checkpoint_arg, disturbance, executor, missing, sampler_spec, write_json)
 
 if TYPE_CHECKING:
     from rtidp.config import PolicyConfig
@@ -39,6 +39,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                         f"warm step (bit-identical to eager); eager, plain PyTorch (default: {DEFAULT_BACKEND}, or "
                         f"$RTIDP_BACKEND)")
     add_disturb_args(e)
+    add_executor_args(e)
     e.set_defaults(func=run)
     return e
 
@@ -64,11 +65,15 @@ def default_sampler(cfg: "PolicyConfig") -> str:
 
 def run(args: argparse.Namespace) -> int:
     from rtidp.evaluate.metrics import format_summary
-    from rtidp.evaluate.rollout import EvalConfig, evaluate
+    from rtidp.evaluate.rollout import EvalConfig
+    from rtidp.evaluate.sweep import evaluate
     from rtidp.kinds import kind_of
     from rtidp.paths import check_paths
 
     ckpt = checkpoint_arg(args)
+    runner = executor(args)
+    if args.video and args.executor != "local":
+        raise ValueError("--video writes GIFs where the episodes run: give it with --executor local")
     if args.sampler is not None:
         spec, file_n = sampler_spec(args)  # the options' errors come before the checkpoint's
     if not ckpt.exists():
@@ -103,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
     hint = "  (no --sampler: the policy's own full denoise; --sampler rti runs RTI)" if args.sampler is None and serves_rti else ""
     print(f"sampler: {spec.label}, {args.episodes} episodes{hint}", flush=True)
     try:
-        summary = evaluate(cfg)
+        summary = evaluate(cfg, executor=runner)
     except KeyboardInterrupt:
         raise KeyboardInterrupt("no result was written (an evaluation starts over: run the command again)") from None
     print(format_summary(summary))

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from rtidp.cli.args import add_checkpoint_args, add_clip_arg, add_command, checkpoint_arg
+from rtidp.cli.args import add_checkpoint_args, add_clip_arg, add_command, add_executor_args, checkpoint_arg, executor
 
 
 def parse_candidate_lists(text: str) -> tuple[tuple[int, ...], ...]:
@@ -37,6 +37,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     ss.add_argument("--threads", type=int, help="torch threads per worker (default: cores / workers)")
     ss.add_argument("--cache", help="record of finished evaluations (default: runs/eval_cache/<task>.jsonl)")
     ss.add_argument("--no-cache", action="store_true", help="run every evaluation again, record nothing")
+    add_executor_args(ss)
     ss.add_argument("--out", default="runs/rti_steps_search.json",
                     help="the chosen list, readable by `rtidp eval --rti-steps-file`, with every evaluation")
     ss.set_defaults(func=run)
@@ -55,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
     from rtidp.sampling.rti import parse_steps
 
     ckpt = checkpoint_arg(args)
+    runner = executor(args)
     if not ckpt.exists():
         print(f"error: checkpoint not found: {ckpt}", file=sys.stderr)
         return 2
@@ -80,7 +82,9 @@ def run(args: argparse.Namespace) -> int:
           f"{len(settings.ordered())} candidates, {f'clip factor {clip:g}' if clip else 'no clip'}; "
           f"cache {cache or 'in memory only'}", flush=True)
     try:
-        result = search_steps(settings, on_result=lambda e: print(
+        from rtidp.evaluate.sweep import evaluate
+
+        result = search_steps(settings, lambda cfg: evaluate(cfg, progress=False, executor=runner), on_result=lambda e: print(
             f"  {list(e.steps)}: success {e.success:.2f}{' (cached)' if e.from_cache else ''}", flush=True))
     except KeyboardInterrupt:
         raise KeyboardInterrupt(f"resume with the same command: finished evaluations are kept in {cache}" if cache

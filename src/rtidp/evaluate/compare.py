@@ -18,7 +18,8 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 
 from rtidp.deploy import DEFAULT_BACKEND
 from rtidp.evaluate.metrics import nfe_histogram_text
-from rtidp.evaluate.rollout import EvalConfig, evaluate, group_per_worker
+from rtidp.evaluate.rollout import EvalConfig, group_per_worker
+from rtidp.evaluate.sweep import run_sweep
 from rtidp.sampling.factory import SamplerSpec
 from rtidp.sampling.rti import parse_steps
 from rtidp.evaluate.observations import observation_sample
@@ -29,6 +30,8 @@ from rtidp.validate import is_int
 if TYPE_CHECKING:
     from rtidp.config import PolicyConfig
     from rtidp.envs.disturb import Disturbance
+    from rtidp.evaluate.cache import EvalCache
+    from rtidp.evaluate.executors import Executor
 
 @dataclass(frozen=True)
 class Row:
@@ -200,6 +203,16 @@ def load_rows(path: str | Path) -> list[Row]:
     return rows_from_json(read_json(path, RowsFileError, "rows file"), str(path))
 
 
+def row_cells(checkpoint: str, rows: list[Row], n_episodes: int, seed_start: int, workers: int,
+              max_steps: int | None = None, backend: str = DEFAULT_BACKEND, trust_pickle: bool = False,
+              disturb: "Disturbance | None" = None) -> list[EvalConfig]:
+    """The evaluations of compare's rollouts, one per row, on the same seeds in groups of one per worker."""
+    batch = group_per_worker(n_episodes, workers)
+    return [EvalConfig(checkpoint=row.checkpoint or checkpoint, sampler=row.spec, n_episodes=n_episodes,
+                       seed_start=seed_start, n_action_steps=row.n_action_steps, workers=workers, batch=batch,
+                       max_steps=max_steps, trust_pickle=trust_pickle, backend=backend, disturb=disturb) for row in rows]
+
+
 def compare(
     checkpoint: str,
     rows: list[Row],
@@ -214,24 +227,23 @@ def compare(
     trust_pickle: bool = False,
     dataset: str | None = None,
     disturb: "Disturbance | None" = None,
+    executor: "Executor | None" = None,
+    cache: "EvalCache | None" = None,
 ) -> list[dict[str, Any]]:
     """Evaluate every row on the same seeds, then time each at batch 1 on observations from `dataset` (None: the
     policy's own demonstrations, else its simulator: rtidp.evaluate.observations); one result dict per row.
-    disturb: Push-T's push in every rollout (rtidp.envs.disturb), its outcome a column of the table."""
+    disturb: Push-T's push in every rollout (rtidp.envs.disturb), its outcome a column of the table.
+    The rows' rollouts are one sweep (rtidp.evaluate.sweep) on `executor` (default: a local pool of `workers`);
+    rows found in `cache` are not rolled out again, and each finished row is kept there as it ends."""
     from rtidp.evaluate.bench import bench
     from rtidp.interop import load_policy_any
 
-    batch = group_per_worker(n_episodes, workers)
-    results = []
-    bar = tqdm(total=len(rows) * (n_episodes + 1), desc="compare", unit="ep", dynamic_ncols=True, disable=not progress)
+    cells = row_cells(checkpoint, rows, n_episodes, seed_start, workers, max_steps, backend, trust_pickle, disturb)
+    bar = tqdm(total=len(rows), desc="compare", unit="ep", dynamic_ncols=True, disable=not progress)  # + the episodes
     with logging_redirect_tqdm(loggers=[logging.getLogger("rtidp")]):  # notes (auto's choices) above the bar
-        for row in rows:
-            bar.set_postfix_str(row.name)
-            cfg = EvalConfig(checkpoint=row.checkpoint or checkpoint, sampler=row.spec, n_episodes=n_episodes,
-                             seed_start=seed_start, n_action_steps=row.n_action_steps, workers=workers, batch=batch,
-                             max_steps=max_steps, trust_pickle=trust_pickle, backend=backend, disturb=disturb)
-            summary = evaluate(cfg, progress=False, on_done=bar.update)  # the bar moves as episode groups finish
-            results.append({"name": row.name, "checkpoint": cfg.checkpoint, "score": summary.to_json()})
+        summaries = run_sweep(cells, executor, cache, bar=bar)  # the bar moves as episode groups finish
+        results = [{"name": row.name, "checkpoint": cfg.checkpoint, "score": s.to_json()}
+                   for row, cfg, s in zip(rows, cells, summaries)]
         torch.set_num_threads(threads)
         loaded: dict[str, tuple[Any, torch.Tensor]] = {}
         for res, row in zip(results, rows):

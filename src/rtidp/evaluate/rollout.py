@@ -1,24 +1,21 @@
-"""Closed-loop rollouts of a policy in the simulator, spread over worker processes.
+"""Closed-loop rollouts of a policy in the simulator: one evaluation's settings, checked and resolved before any
+worker starts, and one group of `batch` episodes run side by side (rtidp.evaluate.executors decides where groups run).
 
-Each worker loads the checkpoint once, then runs groups of `batch` episodes; every policy call is
-timed on its own (observation in, actions out), so the latency figures are the policy's, not the
+Every policy call is timed on its own (observation in, actions out), so the latency figures are the policy's, not the
 simulator's.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import multiprocessing as mp
 import os
-import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from rtidp.control.controller import RTIController
 from rtidp.deploy import CONTROLLER_BACKENDS, DEFAULT_BACKEND
@@ -175,49 +172,34 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int = 10) -> None:
     imageio.mimsave(path, frames, duration=1000 / fps, loop=0)
 
 
-# ----- worker processes -----
-_WORKER: dict[str, Any] = {}
+@dataclass
+class Prepared:
+    """An evaluation checked and resolved as its workers run it (the sampler bound to the policy, the step cap, the
+    action slice and the backend filled in), and what the summary records beside it."""
+
+    cfg: EvalConfig
+    asked_backend: str
+    backend_note: str | None
+    discrete_strategy: str
+
+    def groups(self) -> list[tuple[int, ...]]:
+        """The episode groups, `batch` seeds each: how the seeds are split never depends on who runs them."""
+        seeds = self.cfg.seeds()
+        return [tuple(seeds[i : i + self.cfg.batch]) for i in range(0, len(seeds), self.cfg.batch)]
 
 
-def _init_worker(cfg: EvalConfig) -> None:
-    """Load the policy once per worker. A failure is kept and raised by the first task, so the pool ends with
-    the error instead of respawning workers that fail again."""
-    try:
-        torch.set_num_threads(cfg.threads())
-        policy = load_policy_any(cfg.checkpoint, cfg.trust_pickle)
-        controller = RTIController.from_policy(policy, cfg.sampler, cfg.n_action_steps, backend=cfg.backend)
-        _WORKER.update(cfg=cfg, policy=policy, controller=controller, calls=0, error=None)
-    except Exception as e:  # noqa: BLE001 - re-raised in _work
-        _WORKER.update(error=e)
-
-
-def _init_pool_worker(cfg: EvalConfig) -> None:
-    """A pool worker: Ctrl-C is the parent's to handle (one line, not a traceback per worker), then _init_worker."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _init_worker(cfg)
-
-
-def _work(seeds: list[int]) -> EpisodeGroup:
-    w = _WORKER
-    if w.get("error") is not None:
-        raise w["error"]
-    res = run_group(w["policy"], w["controller"], seeds, w["cfg"], latency_warmed_up=w["calls"] > 0)
-    w["calls"] += 1
-    return res
-
-
-def evaluate(cfg: EvalConfig, progress: bool = True, on_done: Callable[[int], None] | None = None) -> EvalSummary:
-    """Run all episodes and return their summary. progress: a bar of its own; on_done: called with the number of
-    episodes of each finished group (a caller's own bar, as compare's)."""
+def prepare(cfg: EvalConfig) -> Prepared:
+    """Check an evaluation against its policy before any worker starts, and resolve what the workers run (`auto`
+    is measured here once, at the workers' batch and threads, not once per worker)."""
     if cfg.n_episodes < 1:
         raise ValueError("n_episodes must be >= 1")
-    policy = load_policy_any(cfg.checkpoint, cfg.trust_pickle)  # validate before spawning workers
+    policy = load_policy_any(cfg.checkpoint, cfg.trust_pickle)
     check_task(policy)
     check_simulator(policy.cfg.task)  # e.g. robosuite missing: said here, before any measuring or worker
     cfg = dataclasses.replace(cfg, sampler=cfg.sampler.for_policy(policy.cfg))  # what the workers run, recorded as run
     RTIController.from_policy(policy, cfg.sampler, cfg.n_action_steps, backend="eager")  # sampler, action slice valid
     asked, choice_note = cfg.backend, None
-    if cfg.backend == AUTO:  # measured once here, at the workers' batch and threads, not once per worker
+    if cfg.backend == AUTO:
         from rtidp.deploy.compiled import choose_backend
 
         threads = torch.get_num_threads()
@@ -238,33 +220,15 @@ def evaluate(cfg: EvalConfig, progress: bool = True, on_done: Callable[[int], No
         raise ValueError(f"--disturb moves Push-T's block (state observations); {policy.cfg.task} has none")
     if cfg.video_dir and policy.cfg.task not in (*PUSHT_TASKS, BLOCKPUSH):
         raise ValueError(f"videos are only recorded for Push-T and BlockPush; {policy.cfg.task} runs without a renderer")
-    seeds = cfg.seeds()
-    groups = (seeds[i : i + cfg.batch] for i in range(0, len(seeds), cfg.batch))  # made as the workers take them
-    n_groups = -(-len(seeds) // cfg.batch)
-    results: list[EpisodeGroup] = []
-    bar = tqdm(total=len(seeds), desc=f"eval {cfg.sampler.kind}", unit="ep", disable=not progress, dynamic_ncols=True)
-    t0 = time.perf_counter()
-    with bar:  # closed (its line ended) before an interrupt's message is printed
-        if cfg.workers <= 1:
-            _init_worker(cfg)
-            if _WORKER.get("error") is not None:
-                raise _WORKER["error"]
-            for g in groups:
-                results.append(_work(g))
-                bar.update(len(g))
-                if on_done is not None:
-                    on_done(len(g))
-        else:
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(min(cfg.workers, n_groups), initializer=_init_pool_worker, initargs=(cfg,)) as pool:
-                for r in pool.imap_unordered(_work, groups):
-                    results.append(r)
-                    bar.update(len(r.episodes))
-                    if on_done is not None:
-                        on_done(len(r.episodes))
-    summary = summarise(cfg, results, discrete_strategy(policy, cfg.sampler))
-    summary.backend, summary.backend_note = asked, choice_note
-    summary.eval_wall_time_s = round(time.perf_counter() - t0, 1)
+    return Prepared(cfg, asked, choice_note, discrete_strategy(policy, cfg.sampler))
+
+
+def summarise_prepared(prepared: Prepared, groups: list[EpisodeGroup], wall_s: float) -> EvalSummary:
+    """The summary of a prepared evaluation from its finished groups (in any order: episodes are sorted by seed)."""
+    groups = sorted(groups, key=lambda g: g.episodes[0].seed)
+    summary = summarise(prepared.cfg, groups, prepared.discrete_strategy)
+    summary.backend, summary.backend_note = prepared.asked_backend, prepared.backend_note
+    summary.eval_wall_time_s = round(wall_s, 1)
     return summary
 
 

@@ -5,7 +5,7 @@ Each candidate costs a full evaluation (minutes on a robosuite task), so the can
 target sends the search down, one that fails sends it up and nothing below it is tried again. Every
 finished evaluation, DP's included, is stored in an EvalCache keyed by the checkpoint's digest, the
 sampler and the seeds, so an interrupted search resumes where it stopped. The evaluation function is
-injectable (default: rtidp.evaluate.rollout.evaluate), which is how the bisection is unit-tested.
+injectable (default: rtidp.evaluate.sweep.evaluate; `rtidp search-steps --executor ray` runs each on a Ray cluster), which is how the bisection is unit-tested.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from typing import Any, Callable
 
 from rtidp.evaluate.cache import EvalCache, eval_key
 from rtidp.evaluate.results import EvalSummary
-from rtidp.evaluate.rollout import EvalConfig, evaluate, group_per_worker
+from rtidp.evaluate.rollout import EvalConfig, group_per_worker
 from rtidp.sampling.factory import SamplerSpec
 from rtidp.sampling.rti import parse_steps
 from rtidp.sampling.specfile import save_spec
@@ -31,7 +31,9 @@ StepList = tuple[int, ...]
 
 
 def quiet_evaluate(cfg: EvalConfig) -> EvalSummary:
-    """rtidp.evaluate.rollout.evaluate without its progress bar (the default evaluator)."""
+    """rtidp.evaluate.sweep.evaluate without its progress bar, on a local pool (the default evaluator)."""
+    from rtidp.evaluate.sweep import evaluate
+
     return evaluate(cfg, progress=False)
 
 
