@@ -209,19 +209,29 @@ def test_kill_minus_9_during_flow_training_then_resume_is_exact(tmp_path, pusht_
     assert ta.keys() == tb.keys() and all(torch.equal(ta[k], tb[k]) for k in ta)
 
 
-def test_compiled_flow_warm_step_equals_eager():
-    from rtidp.deploy.compiled import CompiledWarm, fast_samplers
+@pytest.mark.parametrize("backend, atol", [("graph", 1e-5), ("onnx-graph", 1e-4)])
+def test_compiled_flow_warm_step_equals_eager(backend, atol):
+    """The warm step as one TorchScript graph (graph) or one onnxruntime graph (onnx-graph), RTI-clip included, agrees
+    with eager RTI-flow fed the same draws (onnxruntime's kernels round differently: tests/tolerances.py)."""
+    from rtidp.deploy.compiled import CompiledWarm
+    from rtidp.deploy.compiled import fast_samplers
+    from rtidp.deploy.onnx_warm import OnnxWarm
 
     policy = flow_policy(discrete=(1,))
     cond, prev = _inputs(policy)
-    for spec in (SamplerSpec("rti"), SamplerSpec("rti", rti_steps=(40, 20, 0), guess="raw", solver="midpoint",
-                                                 tail="extrapolate")):
-        fast = fast_samplers(policy, spec.for_policy(policy.cfg), "graph")
-        assert isinstance(fast.warm, CompiledWarm) and fast.backend_used == "graph" and fast.note is None
-        n = torch.tensor([1, 2, 0])
-        eager = fast.warm.warm.run(policy.eps, prev, n, cond, torch.Generator().manual_seed(2))[0]
-        graph = fast.warm.run(fast.eps, prev, n, cond, torch.Generator().manual_seed(2))[0]
-        assert (graph - eager).abs().max() <= 1e-5 and fast.warm.max_abs_diff[3] <= 1e-5
+    n = torch.tensor([1, 2, 0])
+    specs = [SamplerSpec("rti", rti_steps=(40, 20, 0), guess="raw", solver="midpoint", tail="extrapolate")]
+    if backend == "graph":  # onnx-graph: the one spec (its export draws no noise), the exports take long
+        specs.append(SamplerSpec("rti"))
+    for spec in specs:
+        spec = spec.for_policy(policy.cfg)
+        fast = fast_samplers(policy, spec, backend)
+        assert isinstance(fast.warm, CompiledWarm if backend == "graph" else OnnxWarm)
+        assert fast.backend_used == backend and fast.note is None
+        eager = policy.kind.make_samplers(spec, policy.cfg)[1]
+        want = eager.run(policy.eps, prev, n, cond, torch.Generator().manual_seed(2))[0]
+        got = fast.warm.run(fast.eps, prev, n, cond, torch.Generator().manual_seed(2))[0]
+        assert float((got - want).abs().max()) <= atol
 
 
 def test_cli_eval_of_a_flow_checkpoint_runs_rti_flow_by_default(tmp_path):

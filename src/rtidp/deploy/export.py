@@ -67,6 +67,9 @@ def exportable_spec(policy: DiffusionPolicy, spec: SamplerSpec | None = None) ->
     (checked before any work, so a command can refuse before it starts)."""
     spec = (SamplerSpec.default() if spec is None else spec).for_policy(policy.cfg)
     policy.kind.check_spec(spec)
+    if policy.kind.output != "eps":
+        raise ValueError(f"export writes DDPM warm starts of epsilon networks; {policy.kind.name} policies (a velocity "
+                         "network) are not exported yet (their compiled warm step runs in-process: --backend graph)")
     if spec.kind != "rti":
         raise ValueError(f"export writes an RTI policy: give an rti sampler (got {spec.kind!r})")
     if spec.ensemble is not None or spec.refresh is not None or spec.escalate is not None:

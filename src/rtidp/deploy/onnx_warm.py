@@ -83,6 +83,8 @@ class OnnxWarm:
         noise = draw_noise(self.n_noise, tuple(prev.shape), generator, prev)
         feeds = {"cond": cond.detach().float().contiguous().numpy(), "prev": prev.detach().contiguous().numpy(),
                  "n_executed": n.long().contiguous().numpy(), "noise": noise.contiguous().numpy()}
+        if not self.n_noise:  # a warm step that draws nothing (RTI-flow's raw guess): the export has no noise input
+            del feeds["noise"]
         chunk = torch.from_numpy(self.session.run(None, feeds)[0])
         return chunk, torch.full((B,), float(self.nfe))
 

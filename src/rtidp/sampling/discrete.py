@@ -25,14 +25,14 @@ def _dims(x: torch.Tensor, dims: Sequence[int]) -> list[int]:
 
 
 def clip_guess(chunk: torch.Tensor, dims: Sequence[int], factor: float) -> torch.Tensor:
-    """Discrete dims of a normalised chunk replaced by sign(x)/factor (0 stays +1/factor)."""
+    """Discrete dims of a normalised chunk replaced by sign(x)/factor (0 stays +1/factor). Written without an indexed
+    assignment, so a traced graph of it exports to ONNX (an index_put there left a node without inputs)."""
     if not dims:
         return chunk
-    out = chunk.clone()
-    d = _dims(chunk, dims)
-    sign = torch.where(out[..., d] >= 0, 1.0, -1.0).to(out.dtype)
-    out[..., d] = sign / factor
-    return out
+    mask = torch.zeros(chunk.shape[-1], dtype=torch.bool, device=chunk.device)
+    mask[torch.tensor(_dims(chunk, dims), dtype=torch.long, device=chunk.device)] = True
+    sign = torch.where(chunk >= 0, 1.0, -1.0).to(chunk.dtype)
+    return torch.where(mask, sign / factor, chunk)
 
 
 def scale_dims(x: torch.Tensor, dims: Sequence[int], factor: float) -> torch.Tensor:

@@ -53,10 +53,10 @@ def solver_nfe(solver: str, n_steps: int) -> int:
 def integrate(eps: EpsFn, x: torch.Tensor, cond: torch.Tensor, times: Sequence[float], solver: str,
               n_grid: int) -> torch.Tensor:
     """x at times[0] carried along dx/dt = v(x, t) to times[-1], one solver step per interval; the network sees
-    n_grid * t."""
+    n_grid * t, one float32 time per row (as the compiled graphs take it)."""
 
     def v(x: torch.Tensor, t: float) -> torch.Tensor:
-        return eps(x, torch.tensor(n_grid * t, dtype=torch.float32, device=x.device), cond)
+        return eps(x, torch.full((x.shape[0],), n_grid * t, dtype=torch.float32, device=x.device), cond)
 
     for t, t_next in zip(times, times[1:]):
         h = t_next - t

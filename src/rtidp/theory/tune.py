@@ -269,6 +269,9 @@ def check_tunable(policy: DiffusionPolicy, spec: "SamplerSpec | None" = None) ->
 
     spec = (SamplerSpec.default() if spec is None else spec).for_policy(policy.cfg)
     policy.kind.check_spec(spec)
+    if policy.kind.output != "eps":
+        raise NotImplementedError(f"tune-k tunes DDPM warm starts of epsilon networks; {policy.kind.name} policies "
+                                  "(a velocity network) are not tuned yet: give RTI-flow's --rti-steps")
     if policy.inpaint:
         raise NotImplementedError("tune-k does not support obs-inpainting policies (their sample holds observations too)")
     return spec
