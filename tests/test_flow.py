@@ -246,3 +246,18 @@ def test_cli_eval_of_a_flow_checkpoint_runs_rti_flow_by_default(tmp_path):
     r = json.loads(out.read_text())
     # 3 predictions of 8 actions: Euler-3 from noise (warm-up), then two RTI-flow warm starts of 4 Euler steps
     assert r["rti_steps"] == [30, 15, 7, 3, 0] and r["guess"] == "renoise" and r["nfe_per_prediction"] == 4.0
+
+
+def test_flow_step_map_norms_of_a_known_linear_field():
+    """v(x, t) = -2 x: the velocity Jacobian's norm is 2, the Euler step's 1 + 2 * 0.15, midpoint's adds h^2 a^2 / 2."""
+    from rtidp.theory.flow_steps import estimate_flow_steps
+
+    policy = flow_policy()
+    policy.model.forward = lambda s, t, c: -2.0 * s
+    obs, act = torch.rand(3, 16, 20) * 512, torch.rand(3, 16, 2) * 512
+    g = torch.Generator().manual_seed(0)
+    euler = estimate_flow_steps(policy, obs, act, (30, 15, 0), "euler", n_iter=5, generator=g)
+    mid = estimate_flow_steps(policy, obs, act, (30, 15, 0), "midpoint", n_iter=5, generator=g)
+    assert euler.timesteps == [30, 15]
+    assert euler.eps_max == pytest.approx([2.0, 2.0], rel=1e-5) and euler.map_mean == pytest.approx([1.3, 1.3], rel=1e-5)
+    assert mid.map_max == pytest.approx([1.3 + 0.15**2 * 2, 1.3 + 0.15**2 * 2], rel=1e-5)
