@@ -59,7 +59,7 @@ def local_reference(policy_file):
 @pytest.fixture(scope="module")
 def cluster():
     ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING",
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="WARNING",
              _system_config={"task_events_report_interval_ms": 100})  # running tasks' PIDs seen within 0.1 s
     yield ray
     ray.shutdown()
@@ -154,6 +154,9 @@ class Interrupted:
     def __init__(self, after: int | None) -> None:
         self.inner, self.after, self.handed = RayExecutor(), after, []
         self.name = "ray"
+
+    def settle(self, cfg):
+        return self.inner.settle(cfg)
 
     def run(self, cells, tasks):
         self.handed.extend(tasks)

@@ -91,13 +91,20 @@ def run(args: argparse.Namespace) -> int:
     from rtidp.evaluate.search import default_cache_path
 
     cache_path = None if args.no_cache else Path(args.cache or default_cache_path(task))
+    cache = EvalCache(cache_path)
     if cache_path is not None:
-        print(f"cache {cache_path}: finished rows are kept there and not rolled out again (--no-cache: run all)",
-              file=sys.stderr)
+        from rtidp.evaluate.compare import row_cells
+        from rtidp.evaluate.sweep import cell_key
+
+        cells = row_cells(str(ckpt), rows, args.episodes, args.seed_start, args.workers, None, args.backend,
+                          args.trust_pickle, disturbance(args))
+        kept = sum(cache.get(cell_key(c)) is not None for c in cells)
+        print(f"cache {cache_path}: {kept} of {len(rows)} rows' rollouts from it (--no-cache: roll out all); "
+              "each finished row is kept there", file=sys.stderr)
     try:
         results = compare(str(ckpt), rows, args.episodes, args.seed_start, args.workers, args.latency_calls,
                           backend=args.backend, trust_pickle=args.trust_pickle, dataset=args.dataset,
-                          disturb=disturbance(args), executor=runner, cache=EvalCache(cache_path))
+                          disturb=disturbance(args), executor=runner, cache=cache)
     except KeyboardInterrupt:
         raise KeyboardInterrupt(f"resume with the same command: finished rows are kept in {cache_path}" if cache_path
                                 else "nothing was kept (--no-cache): run the command again") from None

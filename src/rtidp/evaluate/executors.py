@@ -48,6 +48,10 @@ class Executor(Protocol):
 
     name: str
 
+    def settle(self, cfg: EvalConfig) -> EvalConfig:
+        """The evaluation as this executor runs it (e.g. Ray's threads per task), before it is checked and resolved."""
+        ...
+
     def run(self, cells: Sequence[EvalConfig], tasks: Sequence[Task]) -> Iterator[tuple[Task, EpisodeGroup]]: ...
 
 
@@ -92,6 +96,9 @@ class LocalExecutor:
 
     workers: int = 2
     name: str = "local"
+
+    def settle(self, cfg: EvalConfig) -> EvalConfig:
+        return cfg
 
     def run(self, cells: Sequence[EvalConfig], tasks: Sequence[Task]) -> Iterator[tuple[Task, EpisodeGroup]]:
         if not tasks:
@@ -183,7 +190,7 @@ def _ray_task(cfg: dict[str, Any], seeds: list[int], digest: str, name: str, box
 
 @dataclass
 class RayExecutor:
-    """Tasks on a Ray cluster, `threads` CPUs each (default: the evaluation's --threads, else 1).
+    """Tasks on a Ray cluster, each taking the evaluation's --threads CPUs (default 1).
 
     address: None starts a local Ray instance; "auto" joins the cluster this machine or $RAY_ADDRESS names; else
     HOST:PORT or ray://HOST:PORT. A task whose worker process dies is run again, at most max_retries times; an error
@@ -193,6 +200,10 @@ class RayExecutor:
     max_retries: int = DEFAULT_RETRIES
     name: str = "ray"
     shipped: dict[tuple[str, str], Any] = field(default_factory=dict)  # (path, digest) -> ObjectRef, once per run
+
+    def settle(self, cfg: EvalConfig) -> EvalConfig:
+        """Each task takes --threads CPUs, 1 by default (a node's cores are Ray's to share out, not cores / workers)."""
+        return dataclasses.replace(cfg, threads_per_worker=cfg.threads_per_worker or 1)
 
     def connect(self) -> Any:
         ray = import_ray()
@@ -217,10 +228,10 @@ class RayExecutor:
             digest = file_digest(cfg.checkpoint)
             if (str(cfg.checkpoint), digest) not in self.shipped:
                 self.shipped[(str(cfg.checkpoint), digest)] = ray.put(policy_files(cfg.checkpoint))
-            threads = cfg.threads_per_worker or 1
+            cfg = self.settle(cfg)
             ref = self.shipped[(str(cfg.checkpoint), digest)]
-            plain = config_to_dict(dataclasses.replace(cfg, threads_per_worker=threads))
-            run = remote.options(num_cpus=threads, max_retries=self.max_retries, retry_exceptions=False)
+            plain = config_to_dict(cfg)
+            run = remote.options(num_cpus=cfg.threads_per_worker, max_retries=self.max_retries, retry_exceptions=False)
             name = POLICY + ('' if Path(cfg.checkpoint).is_dir() else Path(cfg.checkpoint).suffix)
             pending[run.remote(plain, list(t.seeds), digest, name, [ref])] = t
         try:
