@@ -12,8 +12,8 @@ python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 # torch first and pinned: a bare `torch` requirement could pull a multi-GB CUDA build.
 echo "setup: torch 2.13.0 (CPU build; about 1 minute on a fresh .venv)"
 python -m pip install -q "torch==2.13.0" 2>&1 | grep -v "^WARNING: Location" || true
-echo "setup: rtidp and its extras (test, fast = onnxruntime, robosuite = robosuite + mujoco, blockpush = pybullet; 1-2 minutes fresh)"
-python -m pip install -q -e ".[test,fast,robosuite,blockpush]" 2>&1 | grep -v "^WARNING: Location" || true
+echo "setup: rtidp and its extras (test, fast = onnxruntime, robosuite = robosuite + mujoco, blockpush = pybullet, ray = Ray core for --executor ray, an 81 MB wheel, about 15 s; 1-2 minutes fresh)"
+python -m pip install -q -e ".[test,fast,robosuite,blockpush,ray]" 2>&1 | grep -v "^WARNING: Location" || true
 # openpi's websocket client, which the serve tests drive unmodified: without its dependencies (dm-tree and pillow are
 # for its image tools; websockets, msgpack and numpy come with rtidp)
 echo "setup: openpi-client (the serve tests' reference client, --no-deps)"
