@@ -261,3 +261,21 @@ def test_flow_step_map_norms_of_a_known_linear_field():
     assert euler.timesteps == [30, 15]
     assert euler.eps_max == pytest.approx([2.0, 2.0], rel=1e-5) and euler.map_mean == pytest.approx([1.3, 1.3], rel=1e-5)
     assert mid.map_max == pytest.approx([1.3 + 0.15**2 * 2, 1.3 + 0.15**2 * 2], rel=1e-5)
+
+
+def test_the_flow_rows_file_suits_a_flow_policy_and_a_dp(tmp_path):
+    """configs/compare/pusht_flow.json: its DP rows run on the default checkpoint, its flow rows on theirs (here
+    tiny stand-ins); a flow row on the DP is refused before any rollout."""
+    from pathlib import Path
+
+    from rtidp.evaluate.compare import RowsFileError, check_rows, load_rows
+
+    rows = load_rows(Path(__file__).resolve().parents[1] / "configs/compare/pusht_flow.json")
+    dp, flow = tmp_path / "dp.safetensors", tmp_path / "flow.safetensors"
+    save_policy(dp, tiny_policy())
+    save_policy(flow, flow_policy())
+    rows = [dataclasses.replace(r, checkpoint=str(flow)) if r.checkpoint else r for r in rows]
+    assert sum(r.checkpoint is not None for r in rows) == 9
+    check_rows(rows, str(dp))
+    with pytest.raises(RowsFileError, match="does not suit its policy"):
+        check_rows([dataclasses.replace(rows[3], checkpoint=None)], str(dp))
