@@ -275,7 +275,27 @@ def test_the_flow_rows_file_suits_a_flow_policy_and_a_dp(tmp_path):
     save_policy(dp, tiny_policy())
     save_policy(flow, flow_policy())
     rows = [dataclasses.replace(r, checkpoint=str(flow)) if r.checkpoint else r for r in rows]
-    assert sum(r.checkpoint is not None for r in rows) == 9
+    assert sum(r.checkpoint is not None for r in rows) == 10
     check_rows(rows, str(dp))
     with pytest.raises(RowsFileError, match="does not suit its policy"):
         check_rows([dataclasses.replace(rows[3], checkpoint=None)], str(dp))
+
+
+def test_rtc_on_a_flow_policy_guides_the_overlap_toward_the_previous_chunk():
+    from rtidp.sampling.flow_rtc import FlowRealTimeChunking
+
+    policy = flow_policy()
+    cond, prev = _inputs(policy)
+    cold = FlowSampler(100, 5, "euler").sample(policy.eps, cond, tuple(prev.shape), torch.Generator().manual_seed(4))
+    plain = FlowRealTimeChunking(100, 5, guidance=0.0, action_start=1)
+    out, nfe = plain.run(policy.eps, prev, 2, cond, torch.Generator().manual_seed(4))
+    assert torch.allclose(out, cold, atol=1e-6) and nfe.tolist() == [5.0] * 3  # no guidance: Euler-5 from the same noise
+    guided = FlowRealTimeChunking(100, 5, guidance=5.0, action_start=1, delay=2)
+    g = guided.run(policy.eps, prev, 2, cond, torch.Generator().manual_seed(4))[0]
+    y = prev[:, 2:5]  # the frozen prefix (positions 0..2: action_start 1 + delay 2) of the chunk shifted by 2
+    assert (g[:, :3] - y).abs().mean() < 0.5 * (cold[:, :3] - y).abs().mean()
+    ctl = RTIController.from_policy(policy, SamplerSpec("rtc", 5), seed=0, backend="graph")
+    assert isinstance(ctl.warm, FlowRealTimeChunking) and ctl.backend_used == "eager"  # its guidance needs gradients
+    for _ in range(9):
+        ctl.select_action(torch.rand(3, 20) * 512)
+    assert ctl.last_nfe == 5.0

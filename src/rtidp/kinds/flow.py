@@ -1,5 +1,5 @@
 """Flow-matching policies (rectified flow, pi0's convention; rtidp.sampling.flow): Diffusion Policy's U-Net predicting
-a velocity, trained by conditional flow matching, sampled cold by Euler or midpoint steps or warm-started by RTI-flow.
+a velocity, trained by conditional flow matching, sampled cold by Euler or midpoint steps, warm-started by RTI-flow, or by RTC (its own setting).
 
 The network and data windows are DP's; `noise.num_train_timesteps` (N) is the time grid (t = k / N, the network sees
 N t) and `noise.num_inference_steps` the cold sampler's K; the DDPM betas are unused.
@@ -80,7 +80,7 @@ class FlowObjective:
 class FlowKind(PolicyKind):
     name = "flow"
     section = FlowConfig
-    samplers = ("rti", "euler", "midpoint")
+    samplers = ("rti", "euler", "midpoint", "rtc")  # rtc: rtidp.sampling.flow_rtc, Euler steps with RTC guidance
     output = "velocity"
     description = "flow matching: the U-Net predicts a velocity (pi0's path), Euler / midpoint ODE steps"
 
@@ -106,6 +106,13 @@ class FlowKind(PolicyKind):
         self.check_spec(spec)
         n = cfg.noise.num_train_timesteps
         k = spec.num_inference_steps or cfg.noise.num_inference_steps or n
+        if spec.kind == "rtc":
+            from rtidp.sampling.flow_rtc import FlowRealTimeChunking
+
+            d = cfg.data
+            start = d.n_obs_steps - 1 if d.action_start is None else d.action_start
+            rtc = FlowRealTimeChunking(n, k, spec.guidance, spec.delay or 0, start)  # type: ignore[arg-type]
+            return rtc.cold, rtc
         if spec.kind != "rti":
             return FlowSampler(n, k, spec.kind), None
         solver = spec.solver or "euler"
