@@ -83,8 +83,11 @@ def test_ray_missing_is_a_one_line_error_naming_the_extra(monkeypatch, capsys, p
         assert main(args) == 2, command
         err = capsys.readouterr().err.strip().splitlines()
         assert err == ["error: --executor ray needs Ray, which is not installed: pip install 'rtidp[ray]'"], command
-    assert main(["eval", "--checkpoint", policy_file, "--ray-address", "auto"]) == 2
-    assert "--ray-address applies to --executor ray only" in capsys.readouterr().err
+    for bad, message in ((["--ray-address", "auto"], "--ray-address applies to --executor ray only"),
+                         (["--max-retries", "-1"], "--max-retries must be an integer from 0 to 100, got -1"),
+                         (["--executor", "ray", "--ray-address", " "], "--ray-address is empty")):
+        assert main(["eval", "--checkpoint", policy_file, *bad]) == 2, bad
+        assert message in capsys.readouterr().err, bad
 
 
 def test_work_items_and_results_cross_as_plain_data(policy_file):

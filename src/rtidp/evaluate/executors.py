@@ -255,11 +255,13 @@ def make_executor(name: str = "local", workers: int = 2, address: str | None = N
     before any work)."""
     if name not in EXECUTORS:
         raise ValueError(f"--executor must be one of {EXECUTORS}, got {name!r}")
+    if not isinstance(max_retries, int) or isinstance(max_retries, bool) or not 0 <= max_retries <= 100:
+        raise ValueError(f"--max-retries must be an integer from 0 to 100, got {max_retries!r}")
+    if address is not None and not address.strip():
+        raise ValueError("--ray-address is empty; give HOST:PORT, ray://HOST:PORT or auto (or leave it out)")
     if name == "local":
         if address is not None:
             raise ValueError("--ray-address applies to --executor ray only")
         return LocalExecutor(workers)
     import_ray()
-    if not isinstance(max_retries, int) or max_retries < 0:
-        raise ValueError(f"--max-retries must be an integer >= 0, got {max_retries!r}")
     return RayExecutor(address, max_retries)
