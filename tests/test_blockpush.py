@@ -211,3 +211,17 @@ def test_compare_rows_file_parses():
 
     rows = load_rows(ROOT / "configs" / "compare" / "blockpush.json")
     assert rows[0].reference and {r.spec.kind for r in rows} >= {"ddpm", "ddim", "rti"}
+
+
+def test_compare_table_has_p1_p2_and_mode_switch_columns_only_for_tasks_that_report_them():
+    from rtidp.evaluate.compare import format_markdown
+
+    score = {"score_mean": 0.5, "score_std": 0.1, "success_rate": 0.2, "n_action_steps": 1, "nfe_per_prediction": 3.0,
+             "nfe_histogram": {"3": 10}}
+    row = {"name": "RTI", "checkpoint": "a", "speedup_vs_dp": None,
+           "latency": {"nfe": 3.0, "pred_ms_median": 5.0, "pred_ms_p90": 6.0}}
+    metrics = {"p1": 0.54, "p2": 0.24, "mode_switches": 0.31, "switched": 0.22}
+    table = format_markdown([{**row, "score": {**score, "task_metrics": metrics}}]).splitlines()
+    assert table[0].endswith("| p1 | p2 | mode switches / episode (episodes with one) |")
+    assert table[2].endswith("| 0.54 | 0.24 | 0.31 (22%) |") and table[1].count("|") == table[2].count("|")
+    assert "p1" not in format_markdown([{**row, "score": score}])  # Push-T, robosuite: as before

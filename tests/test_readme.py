@@ -36,6 +36,10 @@ def _export() -> dict:
     return json.loads((ROOT / "results/export_latency.json").read_text())
 
 
+def _oracle():
+    return json.loads((ROOT / "results/blockpush_oracle.json").read_text())
+
+
 DEFAULT, PAPER = "rti[30,15,7,3,0]-renoise,chunk", "rti[2,1,0]-raw"
 FIGURES = [  # (the README's text, the value in its file, the format the README rounds it to)
     ("| DP (DDPM-100, 8 actions) | 8 | {} ± ", _compare("DP (DDPM-100, 8 actions)")["score"]["score_mean"], "{:.3f}"),
@@ -57,6 +61,9 @@ FIGURES = [  # (the README's text, the value in its file, the format the README 
     ("**{} s to the first warm action**", _startup()["warm"]["to_first_warm_action_s"], "{:.2f}"),
     ("takes **{} ms median", _export()["warm_ms_median"], "{:.1f}"),
     ("(p90 {} ms)**", _export()["warm_ms_p90"], "{:.1f}"),
+    ("`results/blockpush_oracle.json`): {} of 200 episodes reach p2", _oracle()["succeeded"], "{}"),
+    ("reach p2 (seeds 0..199), {} steps on average", _oracle()["mean_length"], "{:.1f}"),
+    ("no mode switches; {} episodes/s", _oracle()["episodes_per_s"], "{:.3f}"),
 ]
 
 
