@@ -30,6 +30,8 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--only", help="comma-separated variant indices (rows of the config file, from 0) to run")
     ap.add_argument("--out", default="results/rti_sweep")
+    ap.add_argument("--executor", default="local", choices=("local", "ray"), help="as `rtidp compare --executor`")
+    ap.add_argument("--ray-address", help="as `rtidp compare --ray-address`")
     args = ap.parse_args()
     names = [r.name for r in load_rows(ROWS)]
     skip: list[str] = []
@@ -44,7 +46,9 @@ def main() -> int:
     rows = os.path.relpath(ROWS) if not os.path.relpath(ROWS).startswith("..") else str(ROWS)
     argv = ["compare", "--checkpoint", args.checkpoint, "--rows", rows, "--episodes", str(args.episodes),
             "--seed-start", str(args.seed_start), "--workers", str(args.workers),
-            "--out", f"{args.out}_{args.seed_start}"]
+            "--out", f"{args.out}_{args.seed_start}", "--executor", args.executor]
+    if args.ray_address:
+        argv += ["--ray-address", args.ray_address]
     for n in skip:
         argv += ["--skip", n]
     return rtidp_main(argv)

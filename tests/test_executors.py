@@ -114,14 +114,19 @@ def test_ray_compare_equals_the_local_pool_per_episode(cluster, policy_file, loc
     assert len(ex.shipped) == 1  # the policy file went into the object store once for all 4 tasks
 
 
-def running_task_pids() -> set[int]:
-    """PIDs of Ray workers running an episode group now, from Ray's task events."""
+def group_task_events() -> list:
+    """Ray's task events (one per task attempt) of the episode-group tasks (Ray's state API without its dashboard)."""
     from ray._private.state import state
+
+    return [e for e in state._get_all_task_events() if e.HasField("task_info") and e.task_info.name.endswith("_ray_task")]
+
+
+def running_task_pids() -> set[int]:
+    """PIDs of Ray workers running an episode group now."""
     from ray.core.generated.common_pb2 import TaskStatus
 
     running, over = TaskStatus.Value("RUNNING"), {TaskStatus.Value("FINISHED"), TaskStatus.Value("FAILED")}
-    return {e.state_updates.worker_pid for e in state._get_all_task_events()
-            if e.HasField("task_info") and e.task_info.name.endswith("_ray_task") and e.state_updates.worker_pid
+    return {e.state_updates.worker_pid for e in group_task_events() if e.state_updates.worker_pid
             and running in e.state_updates.state_ts_ns and not over & set(e.state_updates.state_ts_ns)}
 
 
@@ -137,6 +142,7 @@ def test_ray_worker_killed_mid_task_is_retried_and_results_equal(cluster, policy
                 break
             time.sleep(0.05)
 
+    before = {e.task_id for e in group_task_events()}
     killer = threading.Thread(target=kill_one)
     killer.start()
     try:
@@ -146,8 +152,14 @@ def test_ray_worker_killed_mid_task_is_retried_and_results_equal(cluster, policy
         killer.join()
     assert len(killed) == 1, "no episode group was seen running"
     with pytest.raises(ProcessLookupError):
-        os.kill(killed[0], 0)  # that worker is gone; its group ran again elsewhere
+        os.kill(killed[0], 0)  # that worker is gone
     assert episodes(out) == local_reference
+    for _ in range(50):  # the events reach Ray's store within a report interval or so
+        attempts = [e.attempt_number for e in group_task_events() if e.task_id not in before]
+        if max(attempts, default=0) >= 1:
+            break
+        time.sleep(0.1)
+    assert max(attempts) == 1 and len(attempts) == 4 + 1  # the killed group ran a second time, the others once
 
 
 class Interrupted:

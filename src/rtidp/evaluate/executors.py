@@ -199,7 +199,7 @@ class RayExecutor:
     address: str | None = None
     max_retries: int = DEFAULT_RETRIES
     name: str = "ray"
-    shipped: dict[tuple[str, str], Any] = field(default_factory=dict)  # (path, digest) -> ObjectRef, once per run
+    shipped: dict[tuple[str, str], Any] = field(default_factory=dict)  # (path, digest) -> ObjectRef: put once
 
     def settle(self, cfg: EvalConfig) -> EvalConfig:
         """Each task takes --threads CPUs, 1 by default (a node's cores are Ray's to share out, not cores / workers)."""
@@ -223,9 +223,10 @@ class RayExecutor:
         ray = self.connect()
         remote = ray.remote(_ray_task)
         pending: dict[Any, Task] = {}
+        digests = {str(c.checkpoint): file_digest(c.checkpoint) for c in cells}  # read once per run, not per task
         for t in tasks:
             cfg = cells[t.cell]
-            digest = file_digest(cfg.checkpoint)
+            digest = digests[str(cfg.checkpoint)]
             if (str(cfg.checkpoint), digest) not in self.shipped:
                 self.shipped[(str(cfg.checkpoint), digest)] = ray.put(policy_files(cfg.checkpoint))
             cfg = self.settle(cfg)
