@@ -23,7 +23,12 @@ p2 = score > 0.9. The reward here is that score so far, so its maximum over an e
 
 from __future__ import annotations
 
+import ctypes
 import math
+import os
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import gymnasium as gym
@@ -49,10 +54,30 @@ COLOURS = {"block": (1.0, 0.34, 0.35, 1), "block2": (0.34, 1.0, 0.35, 1), "targe
            "target2": (0.8, 0.0, 0.0, 1), "effector": (0.18, 0.5, 0.77, 1), "table": (0.2, 0.2, 0.2, 1)}
 
 
+@contextmanager
+def c_output_silenced() -> Iterator[None]:
+    """Silence what C code prints (pybullet's build-time line on import, its argv lines on connect); Python
+    exceptions still propagate."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved, devnull = [os.dup(1), os.dup(2)], os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    os.dup2(devnull, 2)
+    try:
+        yield
+    finally:
+        ctypes.CDLL(None).fflush(None)  # what C buffered goes to /dev/null, not to the restored stdout at exit
+        for fd, old in zip((1, 2), saved):
+            os.dup2(old, fd)
+            os.close(old)
+        os.close(devnull)
+
+
 def require_pybullet() -> Any:
     """Import pybullet, or say in one line how to install it."""
     try:
-        import pybullet
+        with c_output_silenced():
+            import pybullet
     except ImportError:
         raise ImportError(PYBULLET_MISSING) from None
     return pybullet
@@ -84,7 +109,8 @@ class BlockPushEnv(gym.Env):
         self.render_mode = "rgb_array"
         self.max_episode_steps = max_episode_steps
         self.render_size = render_size
-        self.sim = BulletClient(connection_mode=self.p.DIRECT)
+        with c_output_silenced():
+            self.sim = BulletClient(connection_mode=self.p.DIRECT)
         self._build()
         self.action_space = spaces.Box(-MAX_ACTION, MAX_ACTION, shape=(2,), dtype=np.float32)
         self.observation_space = spaces.Box(-5.0, 5.0, shape=(BLOCKPUSH_OBS_DIM,), dtype=np.float32)
