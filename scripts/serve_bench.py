@@ -194,15 +194,17 @@ def overhead(url: str, calls: int) -> dict:
     rng = np.random.default_rng(0)
     n = int(client.get_server_metadata()["n_obs_steps"])
     client.infer({"obs": rng.uniform(0, 500, (1, 20)).astype(np.float32), "reset": True})
-    diffs, rtts = [], []
+    diffs, rtts, server = [], [], []
     for _ in tqdm(range(calls), desc="overhead", unit="call", file=sys.stderr):
         t0 = time.perf_counter()
         reply = client.infer({"obs": rng.uniform(0, 500, (n, 20)).astype(np.float32)})
         rtt = 1000 * (time.perf_counter() - t0)
         rtts.append(rtt)
         diffs.append(rtt - float(reply["server_timing"]["infer_ms"]))
+        server.append(float(reply["server_timing"]["total_ms"]) - float(reply["server_timing"]["infer_ms"]))
     client._ws.close()
     return {"calls": calls, "overhead_ms_p50": pct(diffs, 50), "overhead_ms_p99": pct(diffs, 99),
+            "server_overhead_ms_p50": pct(server, 50), "server_overhead_ms_p99": pct(server, 99),
             "round_trip_ms_p50": pct(rtts, 50)}
 
 

@@ -109,8 +109,9 @@ def test_rtidp_client_is_a_drop_in_controller():
 
 
 # ----- isolation -----
-def noisy(address: str, stop: threading.Event, seed: int, errors: list) -> None:
-    """A session sending random observations, resets and bad requests until `stop`."""
+def noisy(address: str, stop: threading.Event, seed: int, errors: list, reset_rate: float = 0.15) -> None:
+    """A session sending random observations, resets (a share `reset_rate` of its requests) and bad requests until
+    `stop`."""
     rng = np.random.default_rng(seed)
     client = WebsocketClientPolicy(address)
     try:
@@ -120,16 +121,16 @@ def noisy(address: str, stop: threading.Event, seed: int, errors: list) -> None:
                 with pytest.raises(RuntimeError, match="bad request"):
                     client.infer({"obs": rng.normal(size=(3, 7)).astype(np.float32)})
             else:
-                client.infer({"obs": rng.uniform(0, 500, (2, 20)).astype(np.float32), "reset": bool(r < 0.35)})
+                client.infer({"obs": rng.uniform(0, 500, (2, 20)).astype(np.float32), "reset": bool(r < 0.2 + reset_rate)})
     except BaseException as e:  # noqa: BLE001
         errors.append(e)
     finally:
         client._ws.close()
 
 
-def stream_beside(server, n_noisy: int, obs, resets) -> tuple[np.ndarray, list[dict]]:
+def stream_beside(server, n_noisy: int, obs, resets, reset_rate: float = 0.15) -> tuple[np.ndarray, list[dict]]:
     stop, errors = threading.Event(), []
-    threads = [threading.Thread(target=noisy, args=(url(server), stop, i, errors)) for i in range(n_noisy)]
+    threads = [threading.Thread(target=noisy, args=(url(server), stop, i, errors, reset_rate)) for i in range(n_noisy)]
     for t in threads:
         t.start()
     time.sleep(0.2 if n_noisy else 0)
@@ -147,13 +148,14 @@ def stream_beside(server, n_noisy: int, obs, resets) -> tuple[np.ndarray, list[d
 def test_session_stream_is_isolated_from_seven_noisy_sessions(window_ms, max_batch):
     """One session's 40 actions (two episodes) alone, then beside 7 sessions sending random observations, resets and
     bad requests: identical without batching (--max-batch 1); with micro-batching (the requests queued meanwhile, or a
-    200 ms window, so that it batches with them) equal to 1e-5, its noise being its own."""
+    200 ms window beside sessions that do not reset, so that it batches with them: episode starts run alone) equal to
+    1e-5, its noise being its own."""
     policy, proto = tiny_proto()
     obs, resets = observations(40, seed=1), (20,)
     with running(policy, proto, batch_window_ms=window_ms, max_batch=max_batch) as server:
         alone, _ = stream_beside(server, 0, obs, resets)
     with running(policy, proto, batch_window_ms=window_ms, max_batch=max_batch) as server:
-        crowded, replies = stream_beside(server, 7, obs, resets)
+        crowded, replies = stream_beside(server, 7, obs, resets, reset_rate=0.0 if window_ms else 0.15)
         assert server.opened == 8
     if window_ms:
         assert max(r["server_timing"]["batch"] for r in replies) > 1
@@ -287,7 +289,7 @@ def test_readme_serve_figures_equal_their_results_file():
 
 
 def test_warm_requests_go_before_episode_starts_and_between_their_steps(monkeypatch):
-    """Queued warm requests run before queued episode starts; the starts queued together run as one batch; a warm
+    """Queued warm requests run before queued episode starts, as one batch; episode starts run one at a time; a warm
     request arriving during a start runs at its next denoising step, not after it."""
     import types
 
@@ -305,7 +307,7 @@ def test_warm_requests_go_before_episode_starts_and_between_their_steps(monkeypa
         ran.append(names)
         if names == "busy":
             gate.wait(10)
-        if items[0][0].fresh:
+        if names == "first a":
             late = sched.put(*item("late warm", False))
             for k in range(3):
                 between_steps()
@@ -316,12 +318,13 @@ def test_warm_requests_go_before_episode_starts_and_between_their_steps(monkeypa
     monkeypatch.setattr(srv, "run_batch", fake_batch)
     futs = [sched.put(*item("busy", False))]
     time.sleep(0.1)  # the thread is inside "busy"
-    futs += [sched.put(*item(n, f)) for n, f in (("first a", True), ("warm", False), ("first b", True))]
+    futs += [sched.put(*item(n, f)) for n, f in (("first a", True), ("warm", False), ("first b", True),
+                                                  ("warm 2", False))]
     gate.set()
     for f in futs:
         f.result(10)
     sched.shutdown()
-    assert ran == ["busy", "warm", "first a+first b", "late warm", "step 0", "step 1", "step 2"]
+    assert ran == ["busy", "warm+warm 2", "first a", "late warm", "step 0", "step 1", "step 2", "first b"]
 
 
 def test_a_batch_whose_draws_do_not_split_by_row_runs_one_by_one():

@@ -64,6 +64,10 @@ def api_key(args: argparse.Namespace) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # Between requests the inference threads sleep instead of spinning (OpenMP's and onnxruntime's pools): spinning
+    # threads hold the cores the event loop and any client on this machine need (measured: results/serve/bench.json).
+    # Read when torch loads, so set before the first import of it.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from rtidp.control.controller import RTIController
     from rtidp.interop import load_policy_any
     from rtidp.kinds import kind_of

@@ -195,7 +195,8 @@ def _traced_eps(policy: DiffusionPolicy, optimize: bool, batch: int, atol: float
 
 def ort_session(path: str | Path, threads: int | None = None, optimized: str | Path | None = None) -> Any:
     """An onnxruntime CPU InferenceSession for `path` with `threads` intra-op threads (None: torch.get_num_threads()),
-    one inter-op thread, sequential execution and every graph optimisation.
+    one inter-op thread, sequential execution and every graph optimisation; with $OMP_WAIT_POLICY=PASSIVE (as `rtidp
+    serve` sets it) its idle threads sleep instead of spinning.
 
     optimized: a file for the graph after onnxruntime's portable optimisations, written on first use and loaded
     instead of `path` after that (a start-up saving: optimising an unrolled warm step takes most of a second)."""
@@ -212,6 +213,8 @@ def ort_session(path: str | Path, threads: int | None = None, optimized: str | P
         opts.inter_op_num_threads = 1
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         opts.graph_optimization_level = level
+        if os.environ.get("OMP_WAIT_POLICY", "").upper() == "PASSIVE":  # idle threads sleep, as OpenMP's then do
+            opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         return opts
 
     level = ort.GraphOptimizationLevel

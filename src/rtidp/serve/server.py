@@ -107,11 +107,12 @@ def priority(session: Session, req: Request) -> int:
 
 
 class Scheduler:
-    """The one thread predictions run on. Requests queue by priority; when the thread is free it takes every queued
-    request of the higher priority (at most max_batch; with window_s > 0 it first waits up to window_s after the
-    oldest arrived for more) and denoises them as one batch (rtidp.serve.batch). Warm requests that arrive while an
-    episode's first prediction runs are served between its denoising steps (rtidp.sampling.base.between_steps), so
-    a robot in motion waits for one step of a full denoise, not all of it."""
+    """The one thread predictions run on. Warm requests go first: when the thread is free it takes every queued one
+    (at most max_batch; with window_s > 0 it first waits up to window_s after the oldest arrived for more) and
+    denoises them as one batch (rtidp.serve.batch). Episode starts (full denoises) run one at a time, so robots that
+    start together are spread out rather than synchronised into bursts; warm requests that arrive meanwhile are served
+    between its denoising steps (rtidp.sampling.base.between_steps): a robot in motion waits for one step of a full
+    denoise, not all of it."""
 
     def __init__(self, window_s: float = 0.0, max_batch: int = 16) -> None:
         self.window_s, self.max_batch = window_s, max_batch
@@ -154,7 +155,7 @@ class Scheduler:
                         break
                     self.cond.wait(left)
                 prio = WARM if self.queues[WARM] else FIRST  # a warm request that came meanwhile goes first
-            return prio, self._take(prio)
+            return prio, self._take(prio) if prio == WARM else [self.queues[FIRST].popleft()[0]]
 
     def _work(self) -> None:
         while (batch := self._next()) is not None:
@@ -252,6 +253,7 @@ class PolicyServer:
             await conn.send(self._meta_frame)
             while True:
                 message = await conn.recv()
+                received = time.perf_counter()
                 if isinstance(message, str):
                     await conn.close(CloseCode.UNSUPPORTED_DATA, "requests are binary msgpack frames, not text")
                     return
@@ -269,6 +271,7 @@ class PolicyServer:
                 except (ValueError, FloatingPointError) as e:
                     await conn.send(f"error: {e}")
                     continue
+                reply["server_timing"]["total_ms"] = 1000.0 * (time.perf_counter() - received)
                 await conn.send(pack(reply))
         except ConnectionClosed:
             pass
