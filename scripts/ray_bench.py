@@ -4,8 +4,10 @@ The sweep is the quick start's comparison (scripts/main.sh: the bundled Push-T p
 'DDPM-100, 1 action', 20 seeds), its rollouts only (the latency columns are timed in the driver either way). It runs
 on the local pool of --workers processes, then on a local Ray instance of --workers CPUs, then (--two-node) on a
 cluster of two Ray nodes started on this machine (`ray start --head` and `ray start --address`, --workers / 2 CPUs
-each); every run's per-episode results must equal the local pool's. The overhead per task is what Ray adds to each
-episode group ((Ray's wall time - the pool's) / tasks, after Ray is up), beside an empty task's round trip.
+each); every run's per-episode results must equal the local pool's. Figures: each sweep's wall time (the pool's and
+Ray's first include starting their worker processes, which import torch and load the policy; Ray's second runs on
+warm workers), Ray's start, the overhead Ray adds per task on warm workers (an empty task's round trip: submit,
+schedule, return), and (Ray's first wall time - the pool's) / tasks, the start-up difference spread over the tasks.
 
   python scripts/ray_bench.py --two-node --out results/ray_bench.json          # the full run (quiet machine)
   python scripts/ray_bench.py --episodes 2 --max-steps 20 --only 'DDIM-3 cold, 1 action' --two-node   # a check
@@ -140,7 +142,7 @@ def main() -> int:
     res["ray_equal_again"] = per_episode(out) == reference
     res["empty_task_ms"] = empty_round_trip_ms(ray)
     ray.shutdown()
-    res["overhead_per_task_s"] = (res["ray_s"] - res["local_s"]) / tasks
+    res["ray_minus_local_per_task_s"] = (res["ray_s"] - res["local_s"]) / tasks
 
     if args.two_node:
         res["two_node_nodes"], res["two_node_s"], out = two_node_run(ray, cells, max(1, args.workers // 2))
