@@ -96,10 +96,9 @@ class BlockPushOracle:
             if along > -0.02 or np.linalg.norm(lateral) > 0.02:  # the block slid off the push line
                 self.phase = "approach"
             else:
-                dist = float(np.linalg.norm(t - b))
-                speed = min(self.style.push_speed, 0.3 + 2.0 * dist) if dist > 0.03 else self.style.push_speed * 0.6
+                speed = self.style.push_speed * (1.0 if np.linalg.norm(t - b) > 0.03 else 0.6)  # slower near the target
                 goal = ee + u * speed * CONTROL_DT - self.style.lateral_gain * lateral
-                return self._move(ee, goal, max(speed, 0.05))
+                return self._move(ee, goal, speed)
         behind = b - BEHIND * u
         if np.linalg.norm(ee - behind) < 0.008:
             self.phase = "push"
