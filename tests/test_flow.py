@@ -244,7 +244,7 @@ def test_cli_eval_of_a_flow_checkpoint_runs_rti_flow_by_default(tmp_path):
                "--max-steps", "24", "--workers", "1", "--json", str(out)])
     assert rc == 0
     r = json.loads(out.read_text())
-    # 3 predictions of 8 actions: Euler-3 from noise (warm-up), then two RTI-flow warm starts of 4 Euler steps
+    # 3 predictions of 8 actions: Euler-3 from noise and a warm start (warm-up), then RTI-flow timed: 4 Euler steps
     assert r["rti_steps"] == [30, 15, 7, 3, 0] and r["guess"] == "renoise" and r["nfe_per_prediction"] == 4.0
 
 
