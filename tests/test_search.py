@@ -201,3 +201,26 @@ def test_cli_search_steps_checks_arguments_first(tmp_path, capsys):
         main(base + ["--candidates", "2,x"])
     assert "not a comma-separated list" in capsys.readouterr().err
     assert not (tmp_path / "o.json").exists()
+
+
+def test_look_ahead_rounds_take_the_same_path_in_fewer_rounds(ckpt, tmp_path):
+    """With a sweep, each round's candidate goes out with the two the next round may need: the same choice and
+    evaluations as one at a time, in fewer rounds; the look-ahead not needed is cached, none marked as from it."""
+    rti = {(0,): 0.2, (1, 0): 0.5, (2, 1, 0): 0.86, LISTS[3]: 0.9, LISTS[4]: 0.95}
+    one = search_steps(settings(ckpt), FakeEvaluator(rti))
+    fake, rounds = FakeEvaluator(rti), []
+
+    def sweep(cfgs):
+        rounds.append([c.sampler.kind if c.sampler.kind != "rti" else tuple(c.sampler.rti_steps) for c in cfgs])
+        return [fake(c) for c in cfgs]
+
+    store = tmp_path / "c.jsonl"
+    res = search_steps(settings(ckpt, store), FakeEvaluator({}), sweep=sweep)  # the evaluator is never called
+    assert res.chosen == one.chosen == (2, 1, 0) and res.met
+    assert [(e.steps, e.success, e.from_cache) for e in res.evaluated] == [(e.steps, e.success, False) for e in one.evaluated]
+    assert not res.dp.from_cache and res.dp.success == one.dp.success
+    # round 1: DP, the middle [2,1,0] and both next middles; round 2 needs [0] (cached) and looks ahead to [1,0]
+    assert rounds == [["ddpm", (2, 1, 0), (0,), LISTS[3]], [(1, 0)]]
+    assert len(EvalCache(store).entries) == 5  # [4..0] was evaluated ahead and kept
+    again = search_steps(settings(ckpt, store), FakeEvaluator({}), sweep=sweep)
+    assert len(rounds) == 2 and all(e.from_cache for e in again.evaluated) and again.chosen == (2, 1, 0)

@@ -38,6 +38,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     ss.add_argument("--cache", help="record of finished evaluations (default: runs/eval_cache/<task>.jsonl)")
     ss.add_argument("--no-cache", action="store_true", help="run every evaluation again, record nothing")
     add_executor_args(ss)
+    ss.add_argument("--look-ahead", action="store_true",
+                    help="each round's candidate goes out with the two the next round may need (DP with the first), "
+                         "as one sweep: up to 3 evaluations at a time for a cluster with CPUs to spare, the same "
+                         "choice in about half the rounds")
     ss.add_argument("--out", default="runs/rti_steps_search.json",
                     help="the chosen list, readable by `rtidp eval --rti-steps-file`, with every evaluation")
     ss.set_defaults(func=run)
@@ -82,10 +86,11 @@ def run(args: argparse.Namespace) -> int:
           f"{len(settings.ordered())} candidates, {f'clip factor {clip:g}' if clip else 'no clip'}; "
           f"cache {cache or 'in memory only'}", flush=True)
     try:
-        from rtidp.evaluate.sweep import evaluate
+        from rtidp.evaluate.sweep import evaluate, run_sweep
 
+        sweep = (lambda cfgs: run_sweep(cfgs, runner, progress=False)) if args.look_ahead else None
         result = search_steps(settings, lambda cfg: evaluate(cfg, progress=False, executor=runner), on_result=lambda e: print(
-            f"  {list(e.steps)}: success {e.success:.2f}{' (cached)' if e.from_cache else ''}", flush=True))
+            f"  {list(e.steps)}: success {e.success:.2f}{' (cached)' if e.from_cache else ''}", flush=True), sweep=sweep)
     except KeyboardInterrupt:
         raise KeyboardInterrupt(f"resume with the same command: finished evaluations are kept in {cache}" if cache
                                 else "nothing was kept (--no-cache): run the command again") from None

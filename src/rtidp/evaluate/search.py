@@ -10,6 +10,7 @@ injectable (default: rtidp.evaluate.sweep.evaluate; `rtidp search-steps --execut
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
@@ -27,6 +28,7 @@ DP_SPEC = SamplerSpec("ddpm")  # the reference: the policy's full DDPM denoise, 
 MET_EPS = 1e-9  # success rates are ratios of episode counts: compare with a little slack
 
 Evaluator = Callable[[EvalConfig], EvalSummary]
+Sweeper = Callable[[list[EvalConfig]], list[EvalSummary]]  # several evaluations at once (rtidp.evaluate.sweep.run_sweep)
 StepList = tuple[int, ...]
 
 
@@ -198,23 +200,45 @@ def evaluation_key(checkpoint: str, spec: SamplerSpec, n_action_steps: int, epis
     return eval_key(checkpoint, spec.to_dict(), n_action_steps, episodes, seed_start, max_steps)
 
 
+def eval_config(settings: SearchSettings, checkpoint: str, spec: SamplerSpec, n_action_steps: int | None) -> EvalConfig:
+    """One evaluation on the settings' seeds (in groups of one per worker)."""
+    return EvalConfig(checkpoint=checkpoint, sampler=spec, n_episodes=settings.episodes, seed_start=settings.seed_start,
+                      n_action_steps=n_action_steps, workers=settings.workers,
+                      batch=group_per_worker(settings.episodes, settings.workers), max_steps=settings.max_steps,
+                      trust_pickle=settings.trust_pickle, threads_per_worker=settings.threads_per_worker)
+
+
+def _evaluation(checkpoint: str, spec: SamplerSpec, n_action_steps: int | None, s: EvalSummary) -> Evaluation:
+    ran = SamplerSpec.from_dict(s.sampler_spec) if s.sampler_spec else spec  # as bound to the policy
+    n = s.n_action_steps if s.n_action_steps is not None else n_action_steps
+    return Evaluation(checkpoint, ran, n, s.success_rate, s.nfe_per_prediction, s.mean_steps, s.eval_wall_time_s)
+
+
 def evaluate_cached(settings: SearchSettings, checkpoint: str, spec: SamplerSpec, n_action_steps: int | None,
                     cache: EvalCache, evaluator: Evaluator = quiet_evaluate) -> Evaluation:
     """One evaluation on the settings' seeds, from the cache if it was run before, else run and recorded."""
     key = evaluation_key(checkpoint, spec, n_action_steps, settings.episodes, settings.seed_start, settings.max_steps)
     if (hit := cache.get(key)) is not None:
         return Evaluation.from_record(hit, from_cache=True)
-    cfg = EvalConfig(checkpoint=checkpoint, sampler=spec, n_episodes=settings.episodes, seed_start=settings.seed_start,
-                     n_action_steps=n_action_steps, workers=settings.workers,
-                     batch=group_per_worker(settings.episodes, settings.workers), max_steps=settings.max_steps,
-                     trust_pickle=settings.trust_pickle, threads_per_worker=settings.threads_per_worker)
-    s = evaluator(cfg)
-    ran = SamplerSpec.from_dict(s.sampler_spec) if s.sampler_spec else spec  # as bound to the policy
-    n = s.n_action_steps if s.n_action_steps is not None else n_action_steps
-    ev = Evaluation(checkpoint, ran, n, s.success_rate, s.nfe_per_prediction, s.mean_steps,
-                    s.eval_wall_time_s, from_cache=False)
+    ev = _evaluation(checkpoint, spec, n_action_steps, evaluator(eval_config(settings, checkpoint, spec, n_action_steps)))
     cache.put(key, ev.record())
     return ev
+
+
+def evaluate_together(settings: SearchSettings, items: list[tuple[SamplerSpec, int | None]], cache: EvalCache,
+                      sweep: Sweeper) -> set[str]:
+    """Evaluate the (spec, n_action_steps) items on the settings' checkpoint that the cache lacks, as one sweep, and
+    record them; returns their cache keys."""
+    todo: dict[str, tuple[SamplerSpec, int | None]] = {}
+    for spec, n in items:
+        key = evaluation_key(settings.checkpoint, spec, n, settings.episodes, settings.seed_start, settings.max_steps)
+        if cache.get(key) is None:
+            todo[key] = (spec, n)
+    if todo:
+        summaries = sweep([eval_config(settings, settings.checkpoint, spec, n) for spec, n in todo.values()])
+        for (key, (spec, n)), s in zip(todo.items(), summaries):
+            cache.put(key, _evaluation(settings.checkpoint, spec, n, s).record())
+    return set(todo)
 
 
 def dp_reference(settings: SearchSettings, evaluator: Evaluator = quiet_evaluate,
@@ -225,23 +249,33 @@ def dp_reference(settings: SearchSettings, evaluator: Evaluator = quiet_evaluate
 
 
 def search_steps(settings: SearchSettings, evaluator: Evaluator = quiet_evaluate, dp: Evaluation | None = None,
-                 on_result: Callable[[Evaluation], None] | None = None) -> SearchResult:
+                 on_result: Callable[[Evaluation], None] | None = None, sweep: Sweeper | None = None) -> SearchResult:
     """Bisect the candidates (sorted by NFE) for the smallest one whose success >= DP's - tolerance.
 
     dp: the reference (default: DP on the settings' checkpoint, evaluated or cached first).
     on_result: called with each candidate's evaluation as it finishes (progress output).
+    sweep: each round's candidate goes out together with the two the next round may need (and DP with the first),
+    as one sweep (e.g. on a Ray cluster): the same path and choice as one at a time in about half the rounds; the
+    look-ahead that was not needed stays in the cache.
     If no candidate meets the target, the best one tried is chosen (ties: the shorter) and `met` is False.
     """
-    dp = dp or dp_reference(settings, evaluator)
-    target = dp.success - settings.tolerance
     lists = settings.ordered()
     cache = EvalCache(settings.cache)
+    fresh: set[str] = set()  # keys this search evaluated (a look-ahead read back is not "from cache")
+    if sweep is not None and dp is None:
+        fresh |= evaluate_together(settings, [(DP_SPEC, None)] + _round(settings, lists, 0, len(lists) - 1), cache, sweep)
+    dp = dp or evaluate_cached(settings, settings.checkpoint, DP_SPEC, None, cache, evaluator)
+    dp = dataclasses.replace(dp, from_cache=dp.from_cache and _key(settings, DP_SPEC, None) not in fresh)
+    target = dp.success - settings.tolerance
     tried: list[Evaluation] = []
     lo, hi, first_met = 0, len(lists) - 1, None
     while lo <= hi:
         mid = (lo + hi) // 2
-        ev = evaluate_cached(settings, settings.checkpoint, settings.rti_spec(lists[mid]), settings.n_action_steps,
-                             cache, evaluator)
+        if sweep is not None:
+            fresh |= evaluate_together(settings, _round(settings, lists, lo, hi), cache, sweep)
+        spec = settings.rti_spec(lists[mid])
+        ev = evaluate_cached(settings, settings.checkpoint, spec, settings.n_action_steps, cache, evaluator)
+        ev = dataclasses.replace(ev, from_cache=ev.from_cache and _key(settings, spec, settings.n_action_steps) not in fresh)
         tried.append(ev)
         if on_result is not None:
             on_result(ev)
@@ -255,6 +289,17 @@ def search_steps(settings: SearchSettings, evaluator: Evaluator = quiet_evaluate
     else:
         chosen = max(tried, key=lambda e: (e.success, -len(e.steps))).steps
     return SearchResult(chosen, first_met is not None, tuple(tried), dp, target, settings, lists)
+
+
+def _key(settings: SearchSettings, spec: SamplerSpec, n: int | None) -> str:
+    return evaluation_key(settings.checkpoint, spec, n, settings.episodes, settings.seed_start, settings.max_steps)
+
+
+def _round(settings: SearchSettings, lists: tuple[StepList, ...], lo: int, hi: int) -> list[tuple[SamplerSpec, int | None]]:
+    """A bisection round's candidate (the middle of lo..hi) and the two the next round may need."""
+    mid = (lo + hi) // 2
+    picks = [mid] + [m for m, ok in (((lo + mid - 1) // 2, lo <= mid - 1), ((mid + 1 + hi) // 2, mid + 1 <= hi)) if ok]
+    return [(settings.rti_spec(lists[i]), settings.n_action_steps) for i in picks]
 
 
 def cached_candidates(settings: SearchSettings) -> list[Evaluation]:
