@@ -160,3 +160,19 @@ def test_export_and_onnxruntime_only_runner_reproduce_rtidp(tmp_path):
     assert_float32_close(out["a1"], a_ref, 2, extra=px, what="warm actions")
     assert out["acts"].shape == (3, B, 2) and np.isfinite(out["acts"]).all()
     assert json.loads((tmp_path / "exp" / "policy.json").read_text())["format"] == "rtidp-onnx/1"
+
+
+def test_onnx_graph_warm_step_with_rti_clip_agrees_with_eager():
+    """A DP with a discrete dim on onnx-graph: the exported warm step (RTI-clip inside) loads and matches eager (the
+    clip's indexed assignment once exported a node without inputs, which onnxruntime refused)."""
+    from rtidp.deploy.onnx_warm import OnnxWarm
+
+    p = tiny_policy(dataclasses.replace(tiny_config(), discrete=DiscreteConfig((1,)))).eval()
+    spec = SamplerSpec("rti", rti_steps=(2, 1, 0)).for_policy(p.cfg)
+    fast = fast_samplers(p, spec, "onnx-graph")
+    assert isinstance(fast.warm, OnnxWarm) and fast.note is None and spec.clip_factor == 10.0
+    g = torch.Generator().manual_seed(0)
+    prev, cond = torch.rand(3, 16, 2, generator=g) * 2 - 1, torch.rand(3, p.global_cond_dim, generator=g) * 2 - 1
+    want = make_warm(spec, p.cfg.noise, (1,)).run(p.eps, prev, 2, cond, torch.Generator().manual_seed(1))[0]
+    got = fast.warm.run(fast.eps, prev, 2, cond, torch.Generator().manual_seed(1))[0]
+    assert float((got - want).abs().max()) <= 1e-4
