@@ -106,6 +106,21 @@ def test_flow_kind_resolves_rti_to_the_flow_warm_start_and_refuses_dp_fields():
         SamplerSpec("euler", solver="midpoint")
 
 
+
+def test_dp_only_paths_refuse_a_flow_policy_by_name():
+    from rtidp.deploy.export import exportable_spec
+    from rtidp.evaluate.paper_loop import PaperRTILoop
+    from rtidp.theory.tune import check_tunable
+
+    policy = flow_policy()
+    with pytest.raises(ValueError, match="flow policies .* are not exported yet"):
+        exportable_spec(policy)
+    with pytest.raises(NotImplementedError, match="flow policies .* are not tuned yet"):
+        check_tunable(policy)
+    with pytest.raises(ValueError, match="a flow policy's network predicts a velocity"):
+        PaperRTILoop(policy)
+
+
 def test_flow_controller_warm_starts_resets_per_env_and_snaps_discrete_dims():
     policy = flow_policy(discrete=(1,))
     obs = torch.rand(3, 20) * 512

@@ -26,6 +26,9 @@ class PaperRTILoop:
     def __init__(self, policy: DiffusionPolicy, steps: Sequence[int] = (2, 1, 0), n_action_steps: int = 1) -> None:
         if policy.inpaint:
             raise ValueError("the paper-loop timing covers global-cond policies")
+        if policy.kind.output != "eps":
+            raise ValueError(f"the paper-loop timing runs DP's DDPM steps; a {policy.kind.name} policy's network predicts a "
+                             "velocity (leave paper-loop out of --backends)")
         self.policy = policy
         self.steps = torch.tensor(list(steps))
         self.scheduler = ddpm_scheduler(policy.cfg.noise)
