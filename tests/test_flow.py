@@ -20,6 +20,8 @@ from rtidp.sampling.factory import SamplerSpec
 from rtidp.sampling.flow import FlowSampler, FlowWarm, integrate, interpolate
 from rtidp.train.loop import Trainer
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 
 def flow_config(**train) -> PolicyConfig:
     return dataclasses.replace(tiny_config(**train), method="flow", section=None)
