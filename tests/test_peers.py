@@ -200,8 +200,8 @@ def test_cli_flags_build_peer_specs():
         sampler_spec(p.parse_args(["eval", "--sampler", "falcon", "--samples", "4"]))
 
 
-@pytest.mark.parametrize("name", ["pusht_peers.json", "can_peers.json"])
-def test_peer_rows_files_hold_the_issues_rows(name):
+@pytest.mark.parametrize("name, delays", [("pusht_peers.json", {0, 2}), ("can_peers.json", {0, 1, 2, 4})])
+def test_peer_rows_files_hold_the_issues_rows(name, delays):
     from rtidp.evaluate.compare import load_rows
 
     rows = load_rows(ROOT / "configs" / "compare" / name)
@@ -209,7 +209,7 @@ def test_peer_rows_files_hold_the_issues_rows(name):
     assert {"ddpm", "ddim", "rti", "rtc", "bid", "falcon"} <= kinds
     ddim = [r for r in rows if r.spec.kind == "ddim" and not r.spec.delay]
     assert [(r.spec.num_inference_steps, r.n_action_steps) for r in ddim] == [(5, 8)]  # the cold control
-    assert {r.spec.delay or 0 for r in rows} == {0, 1, 2, 4}
+    assert {r.spec.delay or 0 for r in rows} == delays  # Push-T: the delays run (scripts/peers_study.sh)
     assert json.loads((ROOT / "configs" / "compare" / name).read_text())  # plain JSON
 
 
