@@ -143,3 +143,37 @@ def lift_config(path, scale: float | None = None) -> PolicyConfig:
         cfg, task="lift_lowdim", data=dataclasses.replace(cfg.data, path=str(path), val_ratio=0.34),
         model=dataclasses.replace(cfg.model, obs_dim=19, action_dim=7), discrete=DiscreteConfig((6,), scale),
     )
+
+
+def kill_and_resume(config_file, tmp_path) -> tuple[dict, dict, dict]:
+    """A real `rtidp train` of `config_file` (checkpoints every 5 steps) run 30 steps in one go, and again killed with
+    SIGKILL after its first checkpoint, then resumed to step 30: (policy tensors of the uninterrupted run, its
+    metadata, policy tensors of the resumed run)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from rtidp.model.checkpoint import read_file
+
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+    def train(out, *extra):
+        return [sys.executable, "-m", "rtidp.cli", "train", "--config", str(config_file), "--out", str(out),
+                *map(str, extra)]
+
+    subprocess.run(train(tmp_path / "a", "--max-steps", 30), check=True, capture_output=True, env=env, timeout=300)
+    b = tmp_path / "b"
+    p = subprocess.Popen(train(b), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    t0 = time.perf_counter()
+    while not (b / "latest.safetensors").exists() and time.perf_counter() - t0 < 240 and p.poll() is None:
+        time.sleep(0.05)
+    p.send_signal(signal.SIGKILL)
+    p.wait(timeout=30)
+    step = read_file(b / "latest.safetensors")[1]["step"]
+    assert 5 <= step < 30
+    subprocess.run(train(b, "--resume", b / "latest.safetensors", "--max-steps", 30), check=True, capture_output=True,
+                   env=env, timeout=300)
+    ta, meta = read_file(tmp_path / "a" / "policy.safetensors")
+    tb, _ = read_file(b / "policy.safetensors")
+    return ta, meta, tb

@@ -11,7 +11,6 @@ from dataclasses import replace
 import hashlib
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -21,7 +20,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import synthetic_dataset, tiny_config, tiny_policy
+from conftest import kill_and_resume, synthetic_dataset, tiny_config, tiny_policy
 from rtidp.cli import main
 from rtidp.config import ConfigError, PolicyConfig
 from rtidp.data.replay import DatasetError, ReplayBuffer
@@ -191,25 +190,7 @@ def test_kill_minus_9_during_training_then_resume_is_exact(tmp_path, pusht_zarr)
     """A real `rtidp train` process killed with SIGKILL, resumed, ends bit-identical to an uninterrupted run."""
     cfg = _config_file(tmp_path, lambda d: d["train"].update(max_steps=400, checkpoint_every=5, snapshot_every=0,
                                                                val_every=5, batch_size=8))
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-
-    def train(out, *extra):
-        return [sys.executable, "-m", "rtidp.cli", "train", "--config", str(cfg), "--out", str(out), *map(str, extra)]
-
-    subprocess.run(train(tmp_path / "a", "--max-steps", 30), check=True, capture_output=True, env=env, timeout=300)
-    b = tmp_path / "b"
-    p = subprocess.Popen(train(b), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
-    t0 = time.perf_counter()
-    while not (b / "latest.safetensors").exists() and time.perf_counter() - t0 < 240 and p.poll() is None:
-        time.sleep(0.05)
-    p.send_signal(signal.SIGKILL)
-    p.wait(timeout=30)
-    step = read_file(b / "latest.safetensors")[1]["step"]
-    assert 5 <= step < 30
-    subprocess.run(train(b, "--resume", b / "latest.safetensors", "--max-steps", 30), check=True, capture_output=True,
-                   env=env, timeout=300)
-    ta, _ = read_file(tmp_path / "a" / "policy.safetensors")
-    tb, _ = read_file(b / "policy.safetensors")
+    ta, _, tb = kill_and_resume(cfg, tmp_path)
     assert ta.keys() == tb.keys() and all(torch.equal(ta[k], tb[k]) for k in ta)
 
 

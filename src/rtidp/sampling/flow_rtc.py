@@ -18,10 +18,10 @@ import torch
 from rtidp.sampling.base import EpsFn
 from rtidp.sampling.flow import FlowSampler
 from rtidp.sampling.rti import shift_chunk
-from rtidp.sampling.rtc import prefix_weights
+from rtidp.sampling.rtc import PrefixGuidance
 
 
-class FlowRealTimeChunking:
+class FlowRealTimeChunking(PrefixGuidance):
     """RTC-flow behind the warm sampler's interface (an episode's first prediction: plain Euler over the same steps).
     guidance: beta, the weight clip (0: plain Euler; inf: no clip); delay: the frozen actions of the previous plan;
     action_start: the chunk index of the first executed action."""
@@ -32,15 +32,6 @@ class FlowRealTimeChunking:
         self.cold = FlowSampler(n_grid, num_steps, "euler")
         self.guidance, self.delay, self.action_start = float(guidance), int(delay), int(action_start)
 
-    @property
-    def nfe(self) -> int:
-        """Network forwards per prediction (each guided step also runs one backward pass through the network)."""
-        return self.cold.nfe
-
-    def weights(self, horizon: int, n_executed: int | torch.Tensor, batch: int) -> torch.Tensor:
-        """(B, T) mask weights of the shifted previous chunk."""
-        n = torch.as_tensor(n_executed).long().expand(batch)
-        return prefix_weights(torch.full((batch,), self.action_start + self.delay), horizon - n, horizon)
 
     def guided_step(self, eps: EpsFn, x: torch.Tensor, t: float, t_next: float, cond: torch.Tensor, y: torch.Tensor,
                     w: torch.Tensor) -> torch.Tensor:

@@ -16,6 +16,7 @@ beta = 5 its default clip. The network's gradient is needed (eager or traced net
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 
@@ -40,7 +41,26 @@ def prefix_weights(start: torch.Tensor | int, end: torch.Tensor | int, total: in
     return torch.where(i >= e, 0.0, w)
 
 
-class RealTimeChunking:
+class PrefixGuidance:
+    """What RTC on DDIM and on flow share: a cold sampler `cold` (its NFE is a prediction's), the frozen prefix
+    (`action_start` + `delay`) and the soft mask over the shifted previous chunk."""
+
+    cold: Any
+    delay: int
+    action_start: int
+
+    @property
+    def nfe(self) -> int:
+        """Network forwards per prediction (each guided step also runs one backward pass through the network)."""
+        return self.cold.nfe
+
+    def weights(self, horizon: int, n_executed: int | torch.Tensor, batch: int) -> torch.Tensor:
+        """(B, T) mask weights of the shifted previous chunk."""
+        n = torch.as_tensor(n_executed).long().expand(batch)
+        return prefix_weights(torch.full((batch,), self.action_start + self.delay), horizon - n, horizon)
+
+
+class RealTimeChunking(PrefixGuidance):
     """RTC behind the warm sampler's interface (an episode's first prediction is plain DDIM over the same steps).
 
     num_inference_steps: DDIM steps (None: the policy's own, else all train steps); guidance: the weight clip beta
@@ -57,15 +77,6 @@ class RealTimeChunking:
         self.guidance = float(guidance)
         self.delay, self.action_start = int(delay), int(action_start)
 
-    @property
-    def nfe(self) -> int:
-        """Network forwards per prediction (each guided step also runs one backward pass through the network)."""
-        return self.cold.nfe
-
-    def weights(self, horizon: int, n_executed: int | torch.Tensor, batch: int) -> torch.Tensor:
-        """(B, T) mask weights of the shifted previous chunk."""
-        n = torch.as_tensor(n_executed).long().expand(batch)
-        return prefix_weights(torch.full((batch,), self.action_start + self.delay), horizon - n, horizon)
 
     def guided_step(self, eps: EpsFn, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, y: torch.Tensor,
                     w: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
