@@ -108,9 +108,13 @@ def test_falcon_reuses_a_consistent_buffer_entry_and_not_an_inconsistent_one():
     moved[1, :2] += 3.0  # the second environment's observation changed: its buffered chunk no longer fits
     out, nfe = falcon.run(_cond_only_eps, state, 8, moved, torch.Generator().manual_seed(5))
     assert nfe.tolist() == [3.0, 7.0]  # reused: the 3 partial steps; fallback: the check + a cold DDIM-6
-    part = shift_chunk(state[..., 2:4], 8)
+    g = torch.Generator().manual_seed(5)
+    part, est = falcon.reentry(state, torch.tensor([8, 8]), g)
+    assert torch.equal(part[:, :8], shift_chunk(state[..., 2:4], 8)[:, :8])  # the overlap: the buffered sample
+    assert torch.equal(est, shift_chunk(state[..., 4:], 8))
+    assert not torch.allclose(part[:, 8:], part[:, 15:].expand(-1, 8, -1))  # the new tail: fresh noise, not copies
     assert torch.allclose(out[0], falcon.denoise(_cond_only_eps, part[:1], moved[:1], falcon.j, None)[0])
-    cold = falcon.sample(_cond_only_eps, moved[1:], (1, 16, 2), torch.Generator().manual_seed(5))
+    cold = falcon.sample(_cond_only_eps, moved[1:], (1, 16, 2), g)
     assert torch.allclose(out[1], cold[0])
 
 

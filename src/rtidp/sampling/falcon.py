@@ -5,7 +5,7 @@ current observation, else denoise from noise.
 What is the paper's: the buffer of partially denoised actions from earlier predictions, shifted by the executed
 actions; starting the denoise there (here over DDIM) instead of from Gaussian noise; a consistency threshold; the
 cold fallback. What is ours (the paper's exact criterion and defaults were not read here): one buffer entry, the
-sample `partial` DDIM steps before the end (default half the steps); its consistency is the rms, over the shifted
+sample `partial` DDIM steps before the end (default half the steps), its new tail re-noised at that level (`reentry`); its consistency is the rms, over the shifted
 overlap, of the network's clean estimate of the shifted entry under the current observation minus the clean estimate
 it had under its own; at most `threshold` (normalised units) it is reused (`partial` NFE: the check is its first
 step), above it the prediction is a cold DDIM denoise (1 + steps NFE). The state is (B, T, 3A): the chunk, the buffered
@@ -81,13 +81,25 @@ class Falcon:
         sq = ((est_now - est_then) ** 2).mean(dim=-1) * inside
         return (sq.sum(dim=1) / inside.sum(dim=1).clamp(min=1)).sqrt()
 
+    def reentry(self, prev: torch.Tensor, n: torch.Tensor, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The buffered sample and clean estimate shifted by the `n` (B,) executed actions. The last n positions, which
+        no earlier sample covers, are put at the buffered step's noise level with fresh noise around the shifted
+        estimate's last step (the shift alone would repeat one noisy sample there, noise that is not Gaussian)."""
+        A = prev.shape[2] // 3
+        part, est = shift_chunk(prev[..., A : 2 * A], n), shift_chunk(prev[..., 2 * A :], n)
+        ab = self.scheduler.alphas_cumprod[int(self.timesteps[self.j])].to(part.dtype)
+        noise = torch.randn(part.shape, generator=generator, dtype=part.dtype, device=part.device)
+        T = part.shape[1]
+        tail = torch.arange(T, device=part.device)[None, :] >= (T - n.to(part.device))[:, None]
+        return torch.where(tail[..., None], ab.sqrt() * est + (1 - ab).sqrt() * noise, part), est
+
     @torch.no_grad()
     def run(self, eps: EpsFn, prev: torch.Tensor, n_executed: int | torch.Tensor, cond: torch.Tensor,
             generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The next states from the previous ones, `n_executed` of whose actions ran; (states, NFE per row)."""
         B, A = prev.shape[0], prev.shape[2] // 3
         n = torch.as_tensor(n_executed).long().expand(B)
-        part, est = shift_chunk(prev[..., A : 2 * A], n), shift_chunk(prev[..., 2 * A :], n)
+        part, est = self.reentry(prev, n, generator)
         t = self.timesteps[self.j]
         e = eps(part, t, cond)
         ok = self.consistency(self.estimate(part, e, t), est, n) <= self.threshold
