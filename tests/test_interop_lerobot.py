@@ -133,7 +133,9 @@ def _edited(tmp_path, edit):
 
 
 @pytest.mark.parametrize("edit, message", [
-    (lambda c: c["input_features"].update({"observation.images.top": {"type": "VISUAL", "shape": [3, 96, 96]}}), "RGB encoder"),
+    (lambda c: c["input_features"].update({"observation.images.top": {"type": "VISUAL", "shape": [3, 96, 96]}}), "one camera"),
+    (lambda c: c["input_features"].update({"observation.image": {"type": "VISUAL", "shape": [3, 84, 84]}}),
+     r"input feature 'observation.image' has shape \[3, 84, 84\]; gym-pusht's Push-T frames here are \[3, 96, 96\]"),
     (lambda c: c.update(type="act"), "'diffusion'"),
     (lambda c: c.update(down_dims=[32, 64, 256]), "does not match|shape"),
 ])

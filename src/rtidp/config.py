@@ -211,7 +211,8 @@ ENCODERS = ("small_cnn", "resnet18_gn")
 class VisionConfig:
     """Image observations (Push-T image): each flat observation is `lowdim_dim` low-dimensional values followed by
     an image of `image_shape` (C, H, W) in [0, 1]; the encoder maps a centre/random crop of `crop` pixels to
-    `feature_dim` features. encoder None: a low-dimensional policy."""
+    `feature_dim` features. encoder None: a low-dimensional policy. `num_kp` spatial-softmax keypoints; `out_relu`: a
+    ReLU after the final linear layer (LeRobot's DiffusionRgbEncoder has one, Diffusion Policy's encoder none)."""
 
     encoder: str | None = None
     lowdim_dim: int = 2
@@ -219,17 +220,20 @@ class VisionConfig:
     crop: int = 84
     feature_dim: int = 64
     width: int = 32  # small_cnn's channel width
+    num_kp: int = 32
+    out_relu: bool = False
 
     def __post_init__(self) -> None:
         require(self.encoder is None or self.encoder in ENCODERS, "vision.encoder", f"must be one of {ENCODERS} or null",
                  self.encoder)
         for name, low, limit in (("lowdim_dim", 0, "obs_dim"), ("crop", 8, "image_side"), ("feature_dim", 1, "width"),
-                                 ("width", 16, "width")):
+                                 ("width", 16, "width"), ("num_kp", 1, "width")):
             int_at_least(self, "vision", name, low, limit=limit)
         require(len(self.image_shape) == 3 and all(is_int(d) and 1 <= d <= LIMITS["image_side"] for d in self.image_shape)
                 and self.image_shape[0] == 3, "vision.image_shape", f"must be (3, H, W), H and W <= {LIMITS['image_side']}",
                 self.image_shape)
         require(self.crop <= min(self.image_shape[1:]), "vision.crop", f"must fit in the image {self.image_shape[1:]}", self.crop)
+        require(isinstance(self.out_relu, bool), "vision.out_relu", "must be true or false", self.out_relu)
         require(self.width % 16 == 0, "vision.width", "must be a multiple of 16 (GroupNorm groups of 16 channels)", self.width)
 
     @property

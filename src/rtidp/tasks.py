@@ -7,7 +7,8 @@ from dataclasses import dataclass
 PUSHT = "pusht_state"
 PUSHT_IMAGE = "pusht_image"  # the 96x96 frame + agent position (rtidp.envs.pusht_image)
 GYM_PUSHT_STATE = "gym_pusht_state"  # gym-pusht's environment_state_agent_pos, LeRobot's order (rtidp.envs.gym_pusht)
-PUSHT_TASKS = (PUSHT, PUSHT_IMAGE, GYM_PUSHT_STATE)
+GYM_PUSHT_IMAGE = "gym_pusht_image"  # gym-pusht's pixels_agent_pos: the pusht_image frame + agent, LeRobot image folders
+PUSHT_TASKS = (PUSHT, PUSHT_IMAGE, GYM_PUSHT_STATE, GYM_PUSHT_IMAGE)
 PUSHT_MAX_STEPS = 300  # Diffusion Policy's Push-T episode cap
 BLOCKPUSH = "blockpush"  # Diffusion Policy's multimodal BlockPush, low-dim (rtidp.envs.blockpush, needs pybullet)
 BLOCKPUSH_OBS_DIM, BLOCKPUSH_MAX_STEPS = 16, 350

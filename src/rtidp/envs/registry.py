@@ -32,7 +32,7 @@ def make_env(task: str, start: str = "dp", max_episode_steps: int | None = None)
         from rtidp.envs.pusht import PushTKeypointsEnv
 
         return PushTKeypointsEnv(start=start, max_episode_steps=steps)  # type: ignore[arg-type]
-    if task == "pusht_image":
+    if task in ("pusht_image", "gym_pusht_image"):  # gym-pusht's pixels_agent_pos is this frame and agent position
         from rtidp.envs.pusht_image import FlatPushTImageEnv, PushTImageEnv
 
         return FlatPushTImageEnv(PushTImageEnv(start=start, max_episode_steps=steps))  # type: ignore[arg-type]

@@ -22,14 +22,14 @@ from safetensors.torch import load_file
 
 from rtidp.config import ConfigError, DataConfig, ModelConfig, NoiseConfig, PolicyConfig
 from rtidp.interop.fields import Fields
+from rtidp.interop.lerobot_image import IMAGE, NORM_EPS, encoder_weights, image_affine, vision_config
 from rtidp.model.checkpoint import CheckpointError, check_normalizers, load_network
 from rtidp.model.policy import DiffusionPolicy
 
 STATE, ENV_STATE, ACTION = "observation.state", "observation.environment_state", "action"
-NORM_EPS = 1e-8  # LeRobot's normalizer eps
 LEGACY_PREFIXES = ("normalize_inputs.", "normalize_targets.", "unnormalize_outputs.")
 # rtidp tasks whose env observation is a LeRobot folder's inputs as they come: (name, width) pairs -> task
-TASK_OF_FEATURES = {((STATE, 2), (ENV_STATE, 16)): "gym_pusht_state"}
+TASK_OF_FEATURES = {((STATE, 2), (ENV_STATE, 16)): "gym_pusht_state", ((STATE, 2), (IMAGE, 3 * 96 * 96)): "gym_pusht_image"}
 IMAGE_SHAPE = (3, 96, 96)  # gym-pusht's observation frame (observation_width/height 96), as the Push-T dataset's
 NO_TASK = "lerobot"  # a folder no rtidp simulator observes: runs through RTIController, not `rtidp eval`
 
@@ -82,6 +82,7 @@ def _width(features: Fields, key: str) -> int:
 
 
 def _features(cfg: dict, path: Path) -> tuple[dict[str, int], int]:
+    """The inputs' widths {name: width} in LeRobot's conditioning order (state, image, env state), the action's."""
     f = Fields(cfg, path)
     ins, outs = f.sub("input_features"), f.sub("output_features")
     inputs, outputs = ins.d, outs.d
@@ -91,18 +92,19 @@ def _features(cfg: dict, path: Path) -> tuple[dict[str, int], int]:
         k, shape = next(iter(wrong.items()))
         raise UnsupportedLeRobotPolicy(f"{path}: input feature {k!r} has shape {shape}; gym-pusht's Push-T frames here are "
                                        f"{list(IMAGE_SHAPE)} (channels, height, width)")
-    if images:
-        raise UnsupportedLeRobotPolicy(f"{path}: image inputs {images} need LeRobot's RGB encoder, which rtidp does not "
-                                       "have; state / environment-state policies load")
-    unknown = sorted(set(inputs) - {STATE, ENV_STATE})
+    unknown = sorted(set(inputs) - {STATE, ENV_STATE, IMAGE})
     if unknown:
-        raise UnsupportedLeRobotPolicy(f"{path}: input features {unknown} are not supported "
-                                       f"(only {STATE!r} and {ENV_STATE!r})")
+        raise UnsupportedLeRobotPolicy(f"{path}: input features {unknown} are not supported (only {STATE!r}, {IMAGE!r} "
+                                       f"and {ENV_STATE!r}; an image policy takes one camera, as gym-pusht has)")
+    if images and ENV_STATE in inputs:
+        raise UnsupportedLeRobotPolicy(f"{path}: {IMAGE!r} together with {ENV_STATE!r} is not supported")
     if STATE not in inputs:
         raise UnsupportedLeRobotPolicy(f"{path}: config has no {STATE!r} input; LeRobot's DiffusionPolicy needs one")
     if ACTION not in outputs:
         raise CheckpointError(f"{path}: config has no {ACTION!r} output feature")
     dims = {k: _width(ins, k) for k in (STATE, ENV_STATE) if k in inputs}
+    if images:
+        dims = {STATE: dims[STATE], IMAGE: 3 * IMAGE_SHAPE[1] * IMAGE_SHAPE[2]}
     return dims, _width(outs, ACTION)
 
 
@@ -112,7 +114,7 @@ def _stats(folder: Path, model_tensors: dict[str, torch.Tensor], cfg: dict) -> t
     norm_map = dict(cfg.get("normalization_mapping") or {})
     stats: dict[str, dict[str, torch.Tensor]] = {}
     if legacy:  # older releases: buffers named <module>.buffer_<key with '.' as '_'>.<stat>
-        names = {k.replace(".", "_"): k for k in (STATE, ENV_STATE, ACTION)}
+        names = {k.replace(".", "_"): k for k in (STATE, ENV_STATE, IMAGE, ACTION)}
         for k, v in legacy.items():
             m = re.fullmatch(r"\w+\.buffer_(\w+)\.(min|max|mean|std)", k)
             if m and m.group(1) in names:
@@ -189,6 +191,9 @@ def load_lerobot_policy(folder: str | Path, task: str | None = None) -> Diffusio
     pusht = dims == {STATE: 2, ENV_STATE: 18}
     task = task or ("pusht_state" if pusht else TASK_OF_FEATURES.get(tuple(dims.items()), NO_TASK))
     obs_index: tuple[int, ...] = ()
+    image = IMAGE in dims
+    if image and task != "gym_pusht_image":
+        raise UnsupportedLeRobotPolicy(f"{folder}: an image policy runs as task gym_pusht_image, not {task!r}")
     if task == "pusht_state":
         if not pusht:
             raise UnsupportedLeRobotPolicy(f"{folder}: task pusht_state needs a 2-d state and an 18-d environment state, got {dims}")
@@ -209,6 +214,7 @@ def load_lerobot_policy(folder: str | Path, task: str | None = None) -> Diffusio
                               prediction_type=f.str("prediction_type", "epsilon"),
                               num_inference_steps=f.int("num_inference_steps", None)
                               if cfg.get("noise_scheduler_type", "DDPM") == "DDPM" else None),
+            **({"vision": vision_config(f, dims[STATE], IMAGE_SHAPE)} if image else {}),
         )
     except ConfigError as e:
         raise CheckpointError(f"{folder}: {e}") from None
@@ -216,9 +222,12 @@ def load_lerobot_policy(folder: str | Path, task: str | None = None) -> Diffusio
     policy = DiffusionPolicy(pcfg)
     load_network(policy, {unet_key(k): v for k, v in tensors.items() if k.startswith("diffusion.unet.")},
                  f"{folder}/model.safetensors")
+    if image:
+        load_network(policy, encoder_weights(tensors), f"{folder}/model.safetensors", net="obs_encoder")
     stats, norm_map, legacy = _stats(folder, tensors, cfg)
     types = {STATE: "STATE", ENV_STATE: "ENV"}
-    parts = [_affine(k, types[k], d, stats, norm_map, legacy, folder) for k, d in dims.items()]  # LeRobot's order
+    parts = [image_affine(stats, norm_map.get("VISUAL", "IDENTITY"), IMAGE_SHAPE, folder) if k == IMAGE else
+             _affine(k, types[k], d, stats, norm_map, legacy, folder) for k, d in dims.items()]  # LeRobot's order
     policy.obs_normalizer.scale.copy_(torch.cat([p[0] for p in parts]))
     policy.obs_normalizer.offset.copy_(torch.cat([p[1] for p in parts]))
     a_scale, a_offset = _affine(ACTION, "ACTION", action_dim, stats, norm_map, legacy, folder)

@@ -166,10 +166,12 @@ def policy_from_tensors(path: Path, tensors: dict[str, torch.Tensor], meta: dict
     return policy
 
 
-def load_network(policy: DiffusionPolicy, weights: dict[str, torch.Tensor], where: str) -> None:
-    """Load foreign weights (already renamed to rtidp's names) into the policy's network, every name and shape
-    checked; `where` names the source in errors (e.g. "x.ckpt: state_dicts.ema_model")."""
-    expected = policy.model.state_dict()
+def load_network(policy: DiffusionPolicy, weights: dict[str, torch.Tensor], where: str, net: str = "model") -> None:
+    """Load foreign weights (already renamed to rtidp's names) into one of the policy's networks (its `networks()`
+    group: the noise network, or an image policy's obs_encoder), every name and shape checked; `where` names the
+    source in errors (e.g. "x.ckpt: state_dicts.ema_model")."""
+    module = policy.networks()[net]
+    expected = module.state_dict()
     missing, extra = sorted(set(expected) - set(weights)), sorted(set(weights) - set(expected))
     if missing or extra:
         raise CheckpointError(f"{where} does not match the network its config describes: "
@@ -179,7 +181,7 @@ def load_network(policy: DiffusionPolicy, weights: dict[str, torch.Tensor], wher
             raise CheckpointError(f"{where}: {k!r} is a {type(weights[k]).__name__}, not a tensor")
         if weights[k].shape != v.shape:
             raise CheckpointError(f"{where}: tensor {k!r} has shape {tuple(weights[k].shape)}, the config implies {tuple(v.shape)}")
-    policy.model.load_state_dict(weights)
+    module.load_state_dict(weights)
 
 
 def check_normalizers(policy: DiffusionPolicy, path: str | Path) -> None:

@@ -55,38 +55,43 @@ class SpatialSoftmax(nn.Module):
 
 
 class ImageEncoder(nn.Module):
-    """trunk -> spatial softmax -> linear: (N, 3, H, W) in [0, 1] -> (N, feature_dim)."""
+    """trunk -> spatial softmax -> linear (-> ReLU if out_relu, as LeRobot's DiffusionRgbEncoder):
+    (N, 3, H, W) in [0, 1] -> (N, feature_dim)."""
 
-    def __init__(self, trunk: nn.Module, trunk_channels: int, feature_dim: int = 64, num_kp: int = 32) -> None:
+    def __init__(self, trunk: nn.Module, trunk_channels: int, feature_dim: int = 64, num_kp: int = 32,
+                 out_relu: bool = False) -> None:
         super().__init__()
         self.trunk = trunk
         self.pool = SpatialSoftmax(trunk_channels, num_kp)
         self.linear = nn.Linear(2 * num_kp, feature_dim)
         self.feature_dim = feature_dim
+        self.out_relu = out_relu
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         if image.ndim != 4 or image.shape[1] != 3:
             raise ValueError(f"images must be (N, 3, H, W), got {tuple(image.shape)}")
-        return self.linear(self.pool(self.trunk(image)))
+        out = self.linear(self.pool(self.trunk(image)))
+        return F.relu(out) if self.out_relu else out
 
 
-def resnet18_gn(feature_dim: int = 64) -> ImageEncoder:
-    """Diffusion Policy's image encoder (ResNet-18 trunk with GroupNorm, spatial softmax, 64 features)."""
+def resnet18_gn(feature_dim: int = 64, num_kp: int = 32, out_relu: bool = False) -> ImageEncoder:
+    """Diffusion Policy's image encoder (ResNet-18 trunk with GroupNorm, spatial softmax, 64 features); LeRobot's
+    (rtidp.interop.lerobot_image) is the same trunk, 2 num_kp features and a ReLU."""
     layers: list[nn.Module] = [nn.Conv2d(3, 64, 7, 2, 3, bias=False), _gn(64), nn.ReLU(), nn.MaxPool2d(3, 2, 1)]
     c = 64
     for c_out, stride in ((64, 1), (128, 2), (256, 2), (512, 2)):
         layers += [BasicBlock(c, c_out, stride), BasicBlock(c_out, c_out, 1)]
         c = c_out
-    return ImageEncoder(nn.Sequential(*layers), 512, feature_dim)
+    return ImageEncoder(nn.Sequential(*layers), 512, feature_dim, num_kp, out_relu)
 
 
-def small_cnn(feature_dim: int = 64, width: int = 32) -> ImageEncoder:
+def small_cnn(feature_dim: int = 64, width: int = 32, num_kp: int = 32, out_relu: bool = False) -> ImageEncoder:
     """Four 3x3 convolutions (stride 2, 1, 2, 1) with GroupNorm: a CPU-sized trunk under the same pooling."""
     w = width
     layers: list[nn.Module] = []
     for c_in, c_out, stride in ((3, w, 2), (w, w, 1), (w, 2 * w, 2), (2 * w, 2 * w, 1)):
         layers += [nn.Conv2d(c_in, c_out, 3, stride, 1), _gn(c_out), nn.ReLU()]
-    return ImageEncoder(nn.Sequential(*layers), 2 * w, feature_dim)
+    return ImageEncoder(nn.Sequential(*layers), 2 * w, feature_dim, num_kp, out_relu)
 
 
 def random_crop(image: torch.Tensor, size: int, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -105,9 +110,9 @@ def center_crop(image: torch.Tensor, size: int) -> torch.Tensor:
 
 def make_encoder(cfg: VisionConfig) -> ImageEncoder:
     if cfg.encoder == "resnet18_gn":
-        return resnet18_gn(cfg.feature_dim)
+        return resnet18_gn(cfg.feature_dim, cfg.num_kp, cfg.out_relu)
     if cfg.encoder == "small_cnn":
-        return small_cnn(cfg.feature_dim, cfg.width)
+        return small_cnn(cfg.feature_dim, cfg.width, cfg.num_kp, cfg.out_relu)
     raise ValueError(f"unknown image encoder {cfg.encoder!r}")
 
 

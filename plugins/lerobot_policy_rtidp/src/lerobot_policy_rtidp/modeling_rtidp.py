@@ -49,7 +49,7 @@ class RTIDPPolicy(PreTrainedPolicy):
         if missing:
             raise ValueError(f"policy.base_path: the base policy needs {missing}, the batch has "
                              f"{sorted(k for k in batch if k.startswith('observation'))}")
-        return {k: batch[k].float() for k in self.features}
+        return {k: batch[k].float().flatten(1) for k in self.features}  # an image (B, C, H, W) as its flat width
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs: object) -> Tensor:
