@@ -8,6 +8,12 @@ the same normalised observations and the same noise.
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -18,7 +24,6 @@ from lerobot.policies.factory import make_pre_post_processors
 from lerobot.policies.utils import populate_queues
 from lerobot_policy_rtidp import RTIDPConfig, RTIDPPolicy
 from rtidp.interop.lerobot import load_lerobot_policy
-from rtidp.model.checkpoint import CheckpointError
 
 STATE, IMAGE, IMAGES = "observation.state", "observation.image", "observation.images"
 
@@ -111,8 +116,23 @@ def test_lerobot_and_rtidp_denoise_the_same_chunk(folders, scheduler):
     torch.testing.assert_close(b, a, rtol=0, atol=1e-5)
 
 
-def test_image_of_another_size_is_named(tmp_path):
-    """A folder whose camera is not gym-pusht's 96x96 frame: one line naming the feature and both shapes."""
-    folder = _make_folder(tmp_path / "small", "DDIM", image_shape=(3, 88, 88))
-    with pytest.raises(CheckpointError, match=r"input feature 'observation.image' has shape \[3, 88, 88\]; .*\[3, 96, 96\]"):
-        load_lerobot_policy(folder)
+def _rtidp(*args):
+    exe = Path(sys.executable).with_name("rtidp")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([str(exe), *args], capture_output=True, text=True, env=env, timeout=300)
+
+
+def test_rtidp_eval_runs_an_image_folder_on_gym_pusht_pixels(folders, tmp_path):
+    """`rtidp eval --checkpoint <LeRobot image folder>` picks gym_pusht_image from the folder's features and scores
+    episodes from gym-pusht's starts; a folder with 88x88 frames stops before any episode with one line."""
+    out = _rtidp("eval", "--checkpoint", str(folders["DDIM"]), "--sampler", "ddim", "--num-inference-steps", "10",
+                 "--episodes", "2", "--batch", "2", "--workers", "1", "--start", "gym", "--max-steps", "16",
+                 "--backend", "eager", "--out", str(tmp_path / "r.json"))
+    assert out.returncode == 0, out.stderr[-2000:]
+    r = json.loads((tmp_path / "r.json").read_text())
+    assert len(r["episodes"]) == 2 and all(0 <= e["score"] <= 1 for e in r["episodes"])
+    bad = _rtidp("eval", "--checkpoint", str(_make_folder(tmp_path / "small", "DDIM", image_shape=(3, 88, 88))),
+                 "--episodes", "1", "--out", str(tmp_path / "bad.json"))
+    last = bad.stderr.strip().splitlines()[-1]
+    assert bad.returncode == 2 and last.startswith("error: ") and "'observation.image' has shape [3, 88, 88]" in last
+    assert not (tmp_path / "bad.json").exists()
