@@ -144,3 +144,26 @@ def test_lerobot_eval_and_rtidp_eval_score_the_same_episodes(tmp_path):
     assert max(m - s0 for m, s0 in zip(lerobot_max, start)) > 0.01  # the T was pushed: the scores depend on the actions
     assert lerobot_max == pytest.approx([e["score"] for e in r["episodes"]], abs=1e-6)
     assert info["overall"]["pc_success"] == pytest.approx(100 * r["success_rate"])
+
+
+@pytest.mark.parametrize("fields", [
+    {"kind": "rtc", "delay": 2, "guidance": 3.0, "num_inference_steps": 10},
+    {"kind": "bid", "delay": 1, "samples": 4, "decay": 0.25},
+    {"kind": "falcon", "threshold": 0.2, "partial": 3},
+    {"kind": "rti", "solver": "midpoint", "delay": 1},
+])
+def test_peer_sampler_fields_round_trip(fields, tmp_path):
+    """Every SamplerSpec field is a plugin field; the peers' and the flow solver's survive LeRobot's config
+    save / load (config.json) and give the spec rtidp's own parser gives for the same fields."""
+    from dataclasses import fields as dc_fields
+
+    from lerobot_policy_rtidp.configuration_rtidp import SPEC_FIELDS
+
+    assert set(SPEC_FIELDS) == {f.name for f in dc_fields(SamplerSpec)} - {"kind"}
+    cfg = RTIDPConfig(base_path=str(BUNDLED), **fields)
+    cfg._save_pretrained(tmp_path)
+    from lerobot.configs.policies import PreTrainedConfig
+
+    back = PreTrainedConfig.from_pretrained(str(tmp_path))  # as lerobot-eval reads a policy folder's config.json
+    assert isinstance(back, RTIDPConfig) and back.sampler_spec() == cfg.sampler_spec() == SamplerSpec.from_dict(fields)
+    assert {k: getattr(back, k) for k in fields} == fields

@@ -12,7 +12,8 @@ from lerobot.optim.optimizers import AdamConfig
 from rtidp.sampling.factory import SamplerSpec
 
 SPEC_FIELDS = ("num_inference_steps", "rti_steps", "guess", "step_kind", "first_kind", "clip_factor", "tail",
-               "escalate", "escalate_steps", "ensemble", "refresh", "execute")
+               "escalate", "escalate_steps", "ensemble", "refresh", "execute", "delay", "guidance", "samples", "decay",
+               "threshold", "partial", "solver")  # every SamplerSpec field but kind (tests/test_plugin.py checks)
 
 
 @PreTrainedConfig.register_subclass("rtidp")
@@ -22,7 +23,8 @@ class RTIDPConfig(PreTrainedConfig):
 
     The sampler fields are rtidp's SamplerSpec's; left at None each takes rtidp's default (SamplerSpec.default():
     `kind="rti"` alone is rtidp's RTI; the paper's is `--policy.rti_steps='[2,1,0]' --policy.guess=raw
-    --policy.execute=one`). seed: the controller's noise generator (None: torch's global one, which lerobot-eval
+    --policy.execute=one`; the peers: `kind=rtc|bid|falcon` with delay, guidance, samples, decay, threshold,
+    partial; a flow base's `solver`). seed: the controller's noise generator (None: torch's global one, which lerobot-eval
     seeds with --seed). backend: rtidp's (rtidp.deploy.CONTROLLER_BACKENDS; None: rtidp's default).
     """
 
@@ -40,6 +42,13 @@ class RTIDPConfig(PreTrainedConfig):
     ensemble: float | None = None
     refresh: int | None = None
     execute: str | None = None
+    delay: int | None = None
+    guidance: float | None = None
+    samples: int | None = None
+    decay: float | None = None
+    threshold: float | None = None
+    partial: int | None = None
+    solver: str | None = None
     seed: int | None = None
     backend: str | None = None
     trust_pickle: bool = False
