@@ -97,7 +97,7 @@ def test_folder_whose_features_match_no_task_is_refused_by_eval_in_one_line(tmp_
 
 
 @pytest.mark.parametrize("shape, message", [([3, 384, 384], r"'observation.image' has shape \[3, 384, 384\]"),
-                                            ([3, 96, 96], "RGB encoder")])
+                                            ([3, 96, 96], "'observation.image' together with 'observation.environment_state'")])
 def test_image_folders_are_refused_naming_the_field(tmp_path, shape, message):
     f = export_lerobot(gym_pusht_policy(), tmp_path / "img")
     cfg = json.loads((f / "config.json").read_text())
