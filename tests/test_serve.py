@@ -278,8 +278,9 @@ def test_readme_serve_figures_equal_their_results_file():
     root = Path(__file__).resolve().parents[1]
     readme = (root / "README.md").read_text()
     rows = {r["config"]: r for r in json.loads((root / "results/serve/bench.json").read_text())["rows"]}
-    for name, config in (("openpi sync client", "sync"), ("openpi sync client, `--batch-window-ms 10`", "sync-batch"),
-                         ("rtidp async client", "async"), ("rtidp async client, `--batch-window-ms 10`", "async-batch")):
+    for name, config in (("openpi sync client (defaults: queued requests batched)", "sync"),
+                         ("openpi sync client, `--max-batch 1` (each request alone)", "sync-alone"),
+                         ("openpi sync client, `--batch-window-ms 10`", "sync-batch"), ("rtidp async client", "async")):
         r = rows[config]
         line = (f"| {name} | {r['round_trip_ms_p50']:.0f} / {r['round_trip_ms_p99']:.0f} | {r['infer_ms_p50']:.0f} / "
                 f"{r['infer_ms_p99']:.0f} | {r['deadline_misses']} / {r['ticks']} | {r['score_mean']:.3f} ± ")
