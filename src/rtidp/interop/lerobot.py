@@ -6,7 +6,9 @@ network one to one. Normalisation statistics live in the pre/post-processor file
 inside `model.safetensors` (`normalize_inputs.buffer_<key>.<stat>`); either becomes rtidp's affine
 normaliser. LeRobot conditions on [state, environment state] per observation step; a policy over the
 Push-T state (agent position, 2) and our 9 T keypoints (18) runs in rtidp's Push-T env, whose
-observation is [keypoints, agent], through a column reorder (`data.obs_index`).
+observation is [keypoints, agent], through a column reorder (`data.obs_index`). An image policy
+(`observation.image` + `observation.state`) runs as gym_pusht_image on rtidp's copy of LeRobot's RGB encoder
+(rtidp.interop.lerobot_image).
 """
 
 from __future__ import annotations
@@ -176,7 +178,8 @@ def load_lerobot_policy(folder: str | Path, task: str | None = None) -> Diffusio
 
     task None: 'pusht_state' when the inputs are a 2-d state and an 18-d environment state (the 9 T keypoints
     rtidp's Push-T env observes), with the observation reordered to LeRobot's [state, env state]; else the
-    policy's own layout under task 'lerobot' (usable through RTIController, not `rtidp eval`).
+    policy's own layout under task 'lerobot' (usable through RTIController, not `rtidp eval`); a 2-d state and the
+    96x96 image: 'gym_pusht_image' (flat observation [state, image (3, 96, 96) in [0, 1]], gym-pusht's pixels).
     """
     folder = Path(folder)
     cfg = _read_json(folder / "config.json")
