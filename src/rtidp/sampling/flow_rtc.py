@@ -17,7 +17,6 @@ import torch
 
 from rtidp.sampling.base import EpsFn
 from rtidp.sampling.flow import FlowSampler
-from rtidp.sampling.rti import shift_chunk
 from rtidp.sampling.rtc import PrefixGuidance
 
 
@@ -52,11 +51,8 @@ class FlowRealTimeChunking(PrefixGuidance):
     def run(self, eps: EpsFn, prev: torch.Tensor, n_executed: int | torch.Tensor, cond: torch.Tensor,
             generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The next chunks from fresh noise, guided toward the previous ones shifted by `n_executed`; (chunks, NFE)."""
-        B, T, _ = prev.shape
-        y = shift_chunk(prev, n_executed)
-        w = self.weights(T, n_executed, B).to(prev.device, prev.dtype)[..., None]
-        x = torch.randn(prev.shape, generator=generator, dtype=prev.dtype, device=prev.device)
+        y, w, x = self.start(prev, n_executed, generator)
         times = self.cold.times
         for t, t_next in zip(times, times[1:]):
             x = self.guided_step(eps, x, t, t_next, cond, y, w)
-        return x, torch.full((B,), float(self.nfe))
+        return x, torch.full((prev.shape[0],), float(self.nfe))

@@ -59,6 +59,15 @@ class PrefixGuidance:
         n = torch.as_tensor(n_executed).long().expand(batch)
         return prefix_weights(torch.full((batch,), self.action_start + self.delay), horizon - n, horizon)
 
+    def start(self, prev: torch.Tensor, n_executed: int | torch.Tensor,
+              generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """A guided prediction's inputs: the target (the previous chunks shifted by `n_executed`), its (B, T, 1) mask
+        weights and the fresh noise it starts from."""
+        B, T, _ = prev.shape
+        w = self.weights(T, n_executed, B).to(prev.device, prev.dtype)[..., None]
+        x = torch.randn(prev.shape, generator=generator, dtype=prev.dtype, device=prev.device)
+        return shift_chunk(prev, n_executed), w, x
+
 
 class RealTimeChunking(PrefixGuidance):
     """RTC behind the warm sampler's interface (an episode's first prediction is plain DDIM over the same steps).
@@ -99,10 +108,7 @@ class RealTimeChunking(PrefixGuidance):
     def run(self, eps: EpsFn, prev: torch.Tensor, n_executed: int | torch.Tensor, cond: torch.Tensor,
             generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The next chunks from fresh noise, guided toward the previous ones shifted by `n_executed`; (chunks, NFE)."""
-        B, T, _ = prev.shape
-        y = shift_chunk(prev, n_executed)
-        w = self.weights(T, n_executed, B).to(prev.device, prev.dtype)[..., None]
-        x = torch.randn(prev.shape, generator=generator, dtype=prev.dtype, device=prev.device)
+        y, w, x = self.start(prev, n_executed, generator)
         for t in self.scheduler.timesteps:
             x = self.guided_step(eps, x, t, cond, y, w, generator)
-        return x, torch.full((B,), float(self.nfe))
+        return x, torch.full((prev.shape[0],), float(self.nfe))
