@@ -258,14 +258,14 @@ def test_flow_step_map_norms_of_a_known_linear_field():
 
 
 def test_the_flow_rows_file_suits_a_flow_policy_and_a_dp(tmp_path):
-    """configs/pusht_state_flow_rows.json (into configs/compare/ once the flow checkpoint is bundled): its DP rows run
+    """configs/compare/pusht_state_flow.json: its DP rows run
     on the default checkpoint, its flow rows on theirs (here tiny stand-ins); a flow row on the DP is refused before
     any rollout."""
     from pathlib import Path
 
     from rtidp.evaluate.compare import RowsFileError, check_rows, load_rows
 
-    rows = load_rows(Path(__file__).resolve().parents[1] / "configs/pusht_state_flow_rows.json")
+    rows = load_rows(Path(__file__).resolve().parents[1] / "configs/compare/pusht_state_flow.json")
     dp, flow = tmp_path / "dp.safetensors", tmp_path / "flow.safetensors"
     save_policy(dp, tiny_policy())
     save_policy(flow, flow_policy())
