@@ -294,3 +294,20 @@ def test_rtc_on_a_flow_policy_guides_the_overlap_toward_the_previous_chunk():
     for _ in range(9):
         ctl.select_action(torch.rand(3, 20) * 512)
     assert ctl.last_nfe == 5.0
+
+
+def test_latency_rows_accept_rti_flows_warm_nfe_and_refuse_a_cold_one():
+    """compare's latency check: a timed RTI-flow call makes one NFE per step between the listed levels ([30,15,7,3,0]:
+    4), a DP one per listed level (5); any other count is a call that was not a warm start."""
+    from pathlib import Path
+
+    from rtidp.evaluate.bench import _warm_checked
+    from rtidp.model.checkpoint import load_policy
+
+    root = Path(__file__).resolve().parents[1] / "checkpoints"
+    flow, dp = load_policy(root / "pusht_state_flow.safetensors"), load_policy(root / "pusht_state.safetensors")
+    spec = SamplerSpec("rti", rti_steps=(30, 15, 7, 3, 0), guess="renoise", execute="chunk")
+    _warm_checked(flow, spec, [4.0, 4.0])
+    _warm_checked(dp, spec, [5.0])
+    with pytest.raises(RuntimeError, match="not a warm start"):
+        _warm_checked(flow, spec, [10.0])

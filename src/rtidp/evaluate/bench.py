@@ -106,11 +106,15 @@ def _ran(ctl: RTIController) -> str:
     return f"{ctl.backend_used}@{ctl.threads or torch.get_num_threads()}"
 
 
-def _warm_checked(spec: SamplerSpec, nfe: list[float]) -> None:
-    """RTI rows time warm starts only: every timed call made exactly len(rti_steps) network evaluations."""
+def _warm_checked(policy: DiffusionPolicy, spec: SamplerSpec, nfe: list[float]) -> None:
+    """RTI rows time warm starts only: every timed call made exactly the warm sampler's network evaluations
+    (DP: one per listed step; flow: one per step between them)."""
     fixed = spec.refresh is None and spec.escalate is None  # else the NFE of a warm prediction varies by design
-    if spec.kind == "rti" and fixed and any(n != len(spec.rti_steps) for n in nfe):  # type: ignore[arg-type]
-        raise RuntimeError(f"{spec.label}: a timed call was not a warm start (NFE {sorted(set(nfe))})")
+    if spec.kind != "rti" or not fixed:
+        return
+    warm = policy.kind.make_samplers(spec.for_policy(policy.cfg), policy.cfg)[1].nfe
+    if any(n != warm for n in nfe):
+        raise RuntimeError(f"{spec.label}: a timed call was not a warm start (NFE {sorted(set(nfe))}, not {warm})")
 
 
 def _alternating(runners: Sequence[tuple[Callable[[], Any], int]], rounds: int, warmup: int,
@@ -195,7 +199,7 @@ def bench(
             firsts: dict[str, dict[str, Any]] = {}
             for i, (name, spec, (_, _, ran)) in enumerate(cells):
                 ms, nfe = times[len(forwards) + 1 + i], nfes[i][warmup:]
-                _warm_checked(spec, nfe)
+                _warm_checked(policy, spec, nfe)
                 used = ran.rsplit("@", 1)[0]
                 row = {
                     "sampler": spec.label, "batch": b, "backend": name, "backend_used": used, "ran_on": ran,
