@@ -18,9 +18,8 @@ from torch import nn
 
 from rtidp.model.policy import DiffusionPolicy
 from rtidp.sampling.ddpm_step import DDPMStep
-from rtidp.sampling.discrete import clip_guess
 from rtidp.sampling.flow import FlowWarm, integrate, interpolate
-from rtidp.sampling.rti import WarmStart, shift_each
+from rtidp.sampling.rti import WarmStart, clean_guess, shift_each
 
 
 class _Denoise(nn.Module):
@@ -64,9 +63,7 @@ class WarmGraph(_Denoise):
 
     def forward(self, cond: torch.Tensor, prev: torch.Tensor, n_executed: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         w = self.warm
-        x = shift_each(prev, n_executed, w.tail)
-        if w.clip_factor is not None:
-            x = clip_guess(x, w.discrete_dims, w.clip_factor)
+        x = clean_guess(w, prev, n_executed, shift_each)
         if self.renoise:  # WarmStart.noised with its draw given
             x = w.scheduler.add_noise(x, noise[0], torch.tensor([w.steps[0]], device=x.device))
         return self.denoise(x, cond, noise, int(self.renoise))
@@ -86,9 +83,7 @@ class FlowWarmGraph(nn.Module):
 
     def forward(self, cond: torch.Tensor, prev: torch.Tensor, n_executed: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         w = self.warm
-        x = shift_each(prev, n_executed, w.tail)
-        if w.clip_factor is not None:
-            x = clip_guess(x, w.discrete_dims, w.clip_factor)
+        x = clean_guess(w, prev, n_executed, shift_each)
         if self.renoise:  # FlowWarm.noised with its draw given
             x = interpolate(x, noise[0], w.tau)
         return integrate(self.model, x, cond, w.times, w.solver, w.n_grid)

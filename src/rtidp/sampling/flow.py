@@ -21,9 +21,8 @@ from typing import Sequence
 import torch
 
 from rtidp.sampling.base import EpsFn
-from rtidp.sampling.discrete import clip_guess
 from rtidp.sampling.names import FLOW_SOLVERS, GUESS_MODES, TAILS
-from rtidp.sampling.rti import shift_chunk
+from rtidp.sampling.rti import clean_guess
 from rtidp.validate import is_int, positive_int, positive_number
 
 
@@ -126,8 +125,7 @@ class FlowWarm:
 
     def base(self, prev: torch.Tensor, n_executed: int | torch.Tensor) -> torch.Tensor:
         """The clean guess: the previous chunk shifted by the executed actions, discrete dims clipped."""
-        g = shift_chunk(prev, n_executed, self.tail)
-        return clip_guess(g, self.discrete_dims, self.clip_factor) if self.clip_factor is not None else g
+        return clean_guess(self, prev, n_executed)
 
     def noised(self, base: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """The sample at tau: the guess on the path with fresh noise ('renoise') or the guess itself ('raw')."""

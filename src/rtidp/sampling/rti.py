@@ -10,7 +10,7 @@ much of it ran is the caller's state (see rtidp.control.RTIController); this mod
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Any, Callable, Sequence
 
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
@@ -64,6 +64,14 @@ def shift_chunk(chunk: torch.Tensor, n: int | torch.Tensor, tail: str = "repeat"
     T = chunk.shape[1]
     n = min(n, T)
     return torch.cat([chunk[:, n:], _tail(chunk, n, tail)], dim=1)
+
+
+def clean_guess(warm: Any, prev: torch.Tensor, n_executed: int | torch.Tensor,
+                shift: Callable[..., torch.Tensor] = shift_chunk) -> torch.Tensor:
+    """A warm sampler's (DP's or flow's: its `tail`, `discrete_dims`, `clip_factor`) clean guess: the previous chunks
+    shifted by the executed actions, discrete dims clipped. shift: shift_each in traced graphs (no Python branch)."""
+    g = shift(prev, n_executed, warm.tail)
+    return clip_guess(g, warm.discrete_dims, warm.clip_factor) if warm.clip_factor is not None else g
 
 
 def parse_steps(steps: Sequence[int], num_train_timesteps: int) -> list[int]:
@@ -167,10 +175,7 @@ class WarmStart:
 
     def base(self, prev: torch.Tensor, n_executed: int | torch.Tensor) -> torch.Tensor:
         """The clean guess: the previous chunk shifted by the executed actions, discrete dims clipped."""
-        g = shift_chunk(prev, n_executed, self.tail)
-        if self.clip_factor is not None:
-            g = clip_guess(g, self.discrete_dims, self.clip_factor)
-        return g
+        return clean_guess(self, prev, n_executed)
 
     def noised(self, base: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """The sample at K': the clean guess itself ('raw') or drawn from q(A_K' | A_0 = guess) ('renoise')."""
